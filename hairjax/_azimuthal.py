@@ -37,8 +37,10 @@ def azimuthal_scale(beta_n):
 
 def trimmed_logistic(x, s):
     """Logistic density of scale s, renormalised to [-pi, pi]: e^{-|x|/s} / (s (1 + e^{-|x|/s})^2) / tanh(pi/(2s))."""
-    e = jnp.exp(-jnp.abs(x) / s)
-    return e / (s * jnp.square(1.0 + e)) / jnp.tanh(PI / (2.0 * s))
+    # 1/s and the normaliser are scalars when beta_n is: one per-element divide remains.
+    inv_s = 1.0 / s
+    e = jnp.exp(-jnp.abs(x) * inv_s)
+    return e * (inv_s / jnp.tanh((0.5 * PI) * inv_s)) / jnp.square(1.0 + e)
 
 
 def wrapped_gaussian(x, s, *, terms: int = 2):

@@ -44,8 +44,11 @@ class Fresnel(NamedTuple):
 def _pair(a, b):
     """(r, t) = (((a - b) / (a + b))^2, 4ab / (a + b)^2); r = 0, t = 1 when a = b = 0."""
     s = a + b
-    r = jnp.square(safe_div(a - b, s))
-    t = jnp.where(s > 0, safe_div(4.0 * a * b, s * s), 1.0)
+    # One reciprocal per pair (XLA on CPU writes each multiply-used divide to memory);
+    # 4ab / s^2 as (4ab / s) / s, which cannot overflow since 4ab <= s^2.
+    inv_s = safe_div(1.0, s)
+    r = jnp.square((a - b) * inv_s)
+    t = jnp.where(s > 0, (4.0 * a * b * inv_s) * inv_s, 1.0)
     return r, t
 
 

@@ -64,9 +64,11 @@ def atan2(y, x):
     """
     ax, ay = jnp.abs(x), jnp.abs(y)
     big, small = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
-    t = small / jnp.where(big > 0, big, 1.0)
-    reduce = t > _TAN_PI_8
-    u = jnp.where(reduce, (t - 1.0) / (t + 1.0), t)
+    # One divide: u = t or (t - 1) / (t + 1) with t = small / big, formed directly from
+    # small and big (XLA on CPU writes every divide with several uses to memory).
+    reduce = small > _TAN_PI_8 * big
+    den = jnp.where(reduce, small + big, big)
+    u = jnp.where(reduce, small - big, small) / jnp.where(den > 0, den, 1.0)
     z = u * u
     degree = 9 if jnp.result_type(y, x) == jnp.float64 else 4
     poly = 0.0
