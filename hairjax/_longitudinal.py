@@ -16,8 +16,12 @@ the fiber, so the specular cone is theta_i = -theta_o) and a variance ``v``.
   (see :func:`gaussian_mp` for its normalisation).
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
-from jax.scipy.special import i0e
+import numpy as np
+from jax.scipy.special import i0e, i1e
 
 from ._safe import PI, safe_sqrt
 
@@ -48,16 +52,127 @@ def one_minus_cos_sum(sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o):
     return jnp.where(c > 0, s * s / (1.0 + jnp.maximum(c, 0.0)), 1.0 - c)
 
 
-def log_mp_exact(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o):
-    """log M_p of d'Eon et al. 2011 with the exact Bessel function, in log space."""
+_LOG_I0E_SPLIT = 3.0  # the two float32 pieces of log_i0e meet here
+
+
+def _log_i0e_reference(x):
+    """log(e^{-x} I0(x)) in float64 NumPy (Cephes' I0 below 700, the asymptotic series above)."""
+    x = np.asarray(x, dtype=np.float64)
+    small = x <= 700.0
+    xs = np.where(small, x, 1.0)
+    xl = np.where(small, 700.0, x)
+    t = 1.0 / xl
+    # log(1 + sum_k ((2k-1)!!)^2 / (k! 8^k) t^k): ten terms are exact to 1e-30 for x > 700.
+    series, term = 1.0, 1.0
+    for k in range(1, 11):
+        term = term * (2 * k - 1) ** 2 / (8.0 * k) * t
+        series = series + term
+    return np.where(small, np.log(np.i0(xs)) - xs, -0.5 * np.log(2.0 * np.pi * xl) + np.log(series))
+
+
+@functools.lru_cache(maxsize=None)
+def _log_i0e_coefficients(degree: int = 10):
+    """Monomial coefficients of the two pieces of the float32 :func:`log_i0e`.
+
+    Below the split, log I0(x) as a polynomial in y = x^2 / 4 on [0, split^2 / 4]; above it,
+    log i0e(x) + log(2 pi x) / 2 as a polynomial in t = 1 / x on [0, 1 / split]. Least-squares
+    fits at Chebyshev nodes, made once in float64 NumPy (as :func:`hairjax._safe.atan2`'s).
+    The fits are good to 6e-8; evaluated in float32 the max |error| against scipy is 5e-7
+    (jax's float32 i0e: 4e-7), the rounding of log(2 pi x) (tests/test_bcsdf.py).
+    """
+    def fit(lo, hi, fn):
+        k = np.arange(8 * (degree + 1))
+        z = lo + 0.5 * (hi - lo) * (1.0 - np.cos(np.pi * (k + 0.5) / k.size))
+        c = np.polynomial.polynomial.polyfit(z / hi, fn(z), degree)  # fit on [0, 1], rescale
+        return tuple(float(ck / hi**i) for i, ck in enumerate(c))
+
+    y_max, t_max = 0.25 * _LOG_I0E_SPLIT**2, 1.0 / _LOG_I0E_SPLIT
+    small = fit(0.0, y_max, lambda y: _log_i0e_reference(2.0 * np.sqrt(y)) + 2.0 * np.sqrt(y))
+    large = fit(0.0, t_max, lambda t: _log_i0e_reference(1.0 / np.maximum(t, 1e-300)) + 0.5 * np.log(2.0 * np.pi / np.maximum(t, 1e-300)))
+    return small, large
+
+
+def _horner(coefficients, z):
+    """sum_k c_k z^k and its derivative sum_k k c_k z^(k-1), in one pass."""
+    value, slope = 0.0, 0.0
+    for c in reversed(coefficients):
+        slope = slope * z + value
+        value = value * z + c
+    return value, slope
+
+
+def _log_i0e_and_slope(x):
+    """log i0e(x) and d/dx log i0e(x) = I1(x) / I0(x) - 1, for x >= 0."""
+    if jnp.result_type(x) == jnp.float64:
+        i0 = i0e(x)
+        return jnp.log(i0), i1e(x) / i0 - 1.0
+    small, large = _log_i0e_coefficients()
+    xs = jnp.minimum(x, _LOG_I0E_SPLIT)
+    xl = jnp.maximum(x, _LOG_I0E_SPLIT)
+    p_s, dp_s = _horner(small, 0.25 * xs * xs)
+    t = 1.0 / xl
+    p_l, dp_l = _horner(large, t)
+    use_small = x <= _LOG_I0E_SPLIT
+    value = jnp.where(use_small, p_s - xs, p_l - 0.5 * jnp.log((2.0 * PI) * xl))
+    slope = jnp.where(use_small, 0.5 * xs * dp_s - 1.0, -t * (t * dp_l + 0.5))
+    return value, slope
+
+
+@jax.custom_jvp
+def log_i0e(x):
+    """log(e^{-x} I0(x)) for x >= 0, finite with finite derivatives for every x >= 0.
+
+    float64: jax.scipy's i0e (Cephes' Chebyshev series, 30 + 25 terms, both evaluated under
+    ``where``) and i1e for the derivative. float32: two degree-10 polynomials
+    (:func:`_log_i0e_coefficients`), about a third of the arithmetic. The derivative is
+    written out (custom JVP) so that reverse mode keeps one array per lobe rather than every
+    Horner partial sum (docs/performance.md).
+    """
+    return _log_i0e_and_slope(x)[0]
+
+
+@log_i0e.defjvp
+def _log_i0e_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    value, slope = _log_i0e_and_slope(x)
+    return value, slope * dx
+
+
+def _log_mp_exact_parts(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o):
+    """log M and the pieces of its derivative: (log M, d log M / dv, I1(x) / I0(x) / v)."""
     inv_v = 1.0 / v
     x = cos_theta_i * cos_theta_o * inv_v
-    return (
-        -jnp.log(v)
-        - jnp.log1p(-jnp.exp(-2.0 * inv_v))
-        - one_minus_cos_sum(sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o) * inv_v
-        + jnp.log(i0e(x))
-    )
+    u = one_minus_cos_sum(sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o)
+    log_i0, slope = _log_i0e_and_slope(x)
+    e = jnp.exp(-2.0 * inv_v)
+    value = -jnp.log(v) - jnp.log1p(-e) - u * inv_v + log_i0
+    # d/dv: -1/v + (2/v^2) e / (1 - e) + u / v^2 - L'(x) x / v, with e = exp(-2/v).
+    d_v = inv_v * (-1.0 + 2.0 * inv_v * e / -jnp.expm1(-2.0 * inv_v) + u * inv_v - slope * x)
+    return value, d_v, (1.0 + slope) * inv_v
+
+
+@jax.custom_jvp
+def log_mp_exact(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o):
+    """log M_p of d'Eon et al. 2011 with the exact Bessel function, in log space.
+
+    log M = -log v - log1p(-e^{-2/v}) - (1 - cos(t_i + t_o)) / v + L(x), x = cos t_i cos t_o / v,
+    L = log i0e. Its derivative is written out (custom JVP):
+    d log M = (d/dv) dv + (1 + L'(x)) (cos t_o dcos t_i + cos t_i dcos t_o) / v
+              - (sin t_o dsin t_i + sin t_i dsin t_o) / v,
+    so reverse mode keeps three arrays per lobe instead of every intermediate of the
+    cancellation-free 1 - cos and of the Bessel function (docs/performance.md).
+    """
+    return _log_mp_exact_parts(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o)[0]
+
+
+@log_mp_exact.defjvp
+def _log_mp_exact_jvp(primals, tangents):
+    v, sin_i, cos_i, sin_o, cos_o = primals
+    dv, dsin_i, dcos_i, dsin_o, dcos_o = tangents
+    value, d_v, d_cos = _log_mp_exact_parts(*primals)
+    inv_v = 1.0 / v
+    tangent = d_v * dv + d_cos * (cos_o * dcos_i + cos_i * dcos_o) - inv_v * (sin_o * dsin_i + sin_i * dsin_o)
+    return value, tangent
 
 
 def _i0_series(x, terms: int):

@@ -174,6 +174,51 @@ def test_exact_mp_normalised_and_stable_for_tiny_variance():
             np.testing.assert_allclose(np.asarray(m32), np.asarray(m), rtol=2e-3, atol=1e-6 * float(jnp.max(m)))
 
 
+@pytest.mark.parametrize("dtype, value_tol, slope_tol", [(jnp.float32, 1e-6, 1e-5), (jnp.float64, 1e-14, 1e-14)])
+def test_log_i0e_matches_scipy(dtype, value_tol, slope_tol):
+    """log i0e and its slope I1/I0 - 1 against scipy.special (Cephes, float64) for x in [0, 1e6].
+
+    float32 uses hairjax's fitted polynomials; the bound is a few ulp of the value (jax's own
+    float32 i0e is 4e-7 off). The slope is what reverse mode uses (custom JVP).
+    """
+    from scipy.special import i0e, i1e
+
+    from hairjax._longitudinal import log_i0e
+
+    x = np.concatenate([np.linspace(0.0, 10.0, 5001), np.geomspace(10.0, 1e6, 5001)])
+    xx = jnp.asarray(x, dtype)
+    x64 = np.asarray(xx, np.float64)
+    value = np.asarray(log_i0e(xx), np.float64)
+    slope = np.asarray(jax.vmap(jax.grad(log_i0e))(xx), np.float64)
+    assert np.max(np.abs(value - np.log(i0e(x64)))) < value_tol
+    assert np.max(np.abs(slope - (i1e(x64) / i0e(x64) - 1.0))) < slope_tol
+
+
+def test_exact_mp_custom_derivative_matches_autodiff_of_the_formula():
+    """The hand-written JVP of log M_p equals plain autodiff of d'Eon's formula (jax i0e),
+    w.r.t. v and both inclinations, from v = 1e-3 to 100 (float64)."""
+    from jax.scipy.special import i0e
+
+    from hairjax._longitudinal import log_mp_exact, one_minus_cos_sum
+
+    def plain(v, ti, to):
+        si, ci, so, co = jnp.sin(ti), jnp.cos(ti), jnp.sin(to), jnp.cos(to)
+        inv_v = 1.0 / v
+        return (-jnp.log(v) - jnp.log1p(-jnp.exp(-2.0 * inv_v)) - one_minus_cos_sum(si, ci, so, co) * inv_v
+                + jnp.log(i0e(ci * co * inv_v)))
+
+    def ours(v, ti, to):
+        return log_mp_exact(v, jnp.sin(ti), jnp.cos(ti), jnp.sin(to), jnp.cos(to))
+
+    rng = np.random.default_rng(5)
+    for v in (1e-3, 0.05, 0.3, 4.0, 100.0):
+        for ti, to in rng.uniform(-1.5, 1.5, (4, 2)):
+            g = jax.grad(ours, argnums=(0, 1, 2))(v, ti, to)
+            g_ref = jax.grad(plain, argnums=(0, 1, 2))(v, ti, to)
+            np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-12 * max(1.0, abs(float(g_ref[0]))))
+        check_grads(ours, (v, 0.4, -0.2), order=2, modes=("fwd", "rev"), eps=1e-4 * min(v, 1.0))
+
+
 FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
 
 
