@@ -17,6 +17,7 @@ Detectors, both parameterised by Chiang's logistic scale s:
   sigma^2 = pi^2 s^2 / 3 (d'Eon 2011 uses a wrapped Gaussian).
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -35,12 +36,32 @@ def azimuthal_scale(beta_n):
     return SQRT_PI_OVER_8 * (0.265 * beta_n + 1.194 * b2 + 5.372 * b22)
 
 
+@jax.custom_jvp
 def trimmed_logistic(x, s):
-    """Logistic density of scale s, renormalised to [-pi, pi]: e^{-|x|/s} / (s (1 + e^{-|x|/s})^2) / tanh(pi/(2s))."""
+    """Logistic density of scale s, renormalised to [-pi, pi]: e^{-|x|/s} / (s (1 + e^{-|x|/s})^2) / tanh(pi/(2s)).
+
+    Derivatives written out (custom JVP; reverse mode keeps D and one more array per lobe):
+    d log D / dx = -sign(x) tanh(|x| / 2s) / s,
+    d log D / ds = |x| tanh(|x| / 2s) / s^2 - 1/s + (pi / s^2) / sinh(pi / s).
+    """
     # 1/s and the normaliser are scalars when beta_n is: one per-element divide remains.
     inv_s = 1.0 / s
     e = jnp.exp(-jnp.abs(x) * inv_s)
     return e * (inv_s / jnp.tanh((0.5 * PI) * inv_s)) / jnp.square(1.0 + e)
+
+
+@trimmed_logistic.defjvp
+def _trimmed_logistic_jvp(primals, tangents):
+    x, s = primals
+    dx, ds = tangents
+    value = trimmed_logistic(x, s)
+    inv_s = 1.0 / s
+    g = jnp.tanh((0.5 * inv_s) * jnp.abs(x))
+    # (pi / s^2) / sinh(pi / s) = (2 pi / s^2) e^{-pi/s} / (1 - e^{-2 pi/s}): no overflow as s -> 0.
+    y = PI * inv_s
+    d_norm = inv_s * (-1.0 + 2.0 * y * jnp.exp(-y) / -jnp.expm1(-2.0 * y))
+    d_log = g * inv_s * (jnp.abs(x) * inv_s * ds - jnp.sign(x) * dx) + d_norm * ds
+    return value, value * d_log
 
 
 def wrapped_gaussian(x, s, *, terms: int = 2):

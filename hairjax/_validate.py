@@ -52,7 +52,8 @@ def direction_rule(w, name):
     """A direction: finite, last axis of length 3, unit length to 1e-3 (|w|^2 to 2e-3)."""
     if w.ndim < 1 or w.shape[-1] != 3:
         raise ValueError(f"{name} must have a trailing axis of length 3, got shape {w.shape}")
-    norm2 = jnp.sum(w * w, axis=-1)
+    # Written out rather than jnp.sum: a reduction would be its own kernel and array.
+    norm2 = w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1] + w[..., 2] * w[..., 2]
     return ~(jnp.abs(norm2 - 1.0) <= 2e-3), _message(name, "a finite unit vector (|w| = 1 to 1e-3)")
 
 
@@ -103,5 +104,17 @@ def checked(out, rules):
 
     ``rules`` is a list of ``(bad, message)`` pairs, e.g. ``[h_rule(h), direction_rule(wo, "wo")]``.
     """
-    flags = jnp.stack([jnp.any(bad) for bad, _ in rules])
-    return eqx.branched_error_if(out, jnp.any(flags), jnp.argmax(flags), [m for _, m in rules])
+    # Rules of one shape (e.g. wo, wi and h, per sample) are merged elementwise into the index
+    # of the first failing rule, so there is one reduction per shape rather than per rule.
+    count = len(rules)
+    by_shape = {}
+    for k, (bad, _) in enumerate(rules):
+        by_shape.setdefault(jnp.shape(bad), []).append((k, bad))
+    firsts = []
+    for items in by_shape.values():
+        code = count
+        for k, bad in reversed(items):
+            code = jnp.where(bad, k, code)
+        firsts.append(jnp.min(code))
+    first = jnp.min(jnp.stack(firsts))
+    return eqx.branched_error_if(out, first < count, jnp.minimum(first, count - 1), [m for _, m in rules])
