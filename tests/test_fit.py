@@ -382,3 +382,46 @@ def test_fit_to_3d_tracer_data():
     assert r.converged
     assert r.chi2_per_dof > 2 and not r.trustworthy
     assert any("chi2/dof" in w for w in r.warnings)
+
+
+# --- Convergence basin (experiments/fit_basin.py) ------------------------------------------
+
+
+def test_single_starts_inside_the_mapped_basin_recover_the_truth():
+    """Poor single starts inside the basin of docs/figures/stability_fit_basin.png recover the truth.
+
+    Data as in experiments/fit_basin.py (expected values: the simulated truth, brown hair eta
+    1.55, sigma_a = sigma_a_from_melanin(1.3), beta_m 0.3, beta_n 0.3, tilt 2 deg, scale 2.5;
+    scan_geometry() defaults, model data, 1 % noise, seed 7, point detector). Starts are
+    single (``starts=1``: no grid screen), each a corner cell that the map (5 x 5 and 9 x 9,
+    noise ``rel``) classes "truth" for ``fit``: eta_0 2.2 with beta_m_0 0.05 (slice A),
+    beta_n_0 0.9 with sigma_a_0 = 0.1 x truth (slice B), eta_0 1.2 with tilt_0 10 deg
+    (slice C); the others at the truth. All three must meet the issue's targets, converge, be
+    trustworthy and end in one minimum (equal to within 0.01 standard errors).
+
+    Outside: sigma_a_0 = 10 x truth (slice B's top row, "elsewhere" in the map). The blue
+    channel is then opaque (TT and TRT ~exp(-35)), only R is seen there and R does not depend
+    on sigma_a, so the solver stops on that plateau with blue sigma_a still ~10x. The library
+    must not present this as a good answer: it says "converged" (LM's test is met on a
+    plateau; not asserted) but not trustworthy, with the chi2 and "not determined" warnings,
+    at a cost far above the basin's.
+    """
+    sig = np.asarray(hairjax.sigma_a_from_melanin(1.3), float)
+    truth = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=tuple(sig), beta_m=0.3, beta_n=0.3, alpha_deg=2.0)
+    d = hairjax.simulate(truth, S.scan_geometry(), scale=2.5, noise_relative=0.01, aperture_deg=0.0, seed=7)
+    prob = hairjax.fit_problem(d)
+    base = dict(eta=1.55, sigma_a=sig, beta_m=0.3, beta_n=0.3, alpha_deg=2.0)
+    inside = [dict(eta=2.2, beta_m=0.05), dict(beta_n=0.9, sigma_a=0.1 * sig), dict(eta=1.2, alpha_deg=10.0)]
+    fits = [hairjax.fit(prob, {**base, **start}, starts=1) for start in inside]
+    for r in fits:
+        _assert_targets(r, truth)
+        assert abs(r.scale / 2.5 - 1) < 0.01
+        assert r.converged and r.trustworthy, r.warnings
+    v0, s0 = _vector(fits[0].params, fits[0].scale), _stderr_vector(fits[0])
+    for r in fits[1:]:
+        np.testing.assert_array_less(np.abs(_vector(r.params, r.scale) - v0), 0.01 * s0)
+    out = hairjax.fit(prob, {**base, "sigma_a": 10.0 * sig}, starts=1)
+    assert float(np.asarray(out.params.sigma_a)[2]) > 5 * sig[2]
+    assert not out.trustworthy
+    assert any("chi2/dof" in w for w in out.warnings) and any("not determined" in w for w in out.warnings)
+    assert out.cost > fits[0].cost + 1e5
