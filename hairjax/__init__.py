@@ -13,6 +13,8 @@ from ._params import HairParams as HairParams
 from ._bcsdf import bcsdf as bcsdf
 from ._bcsdf import bcsdf_far as bcsdf_far
 from ._select import select_model as select_model
+from ._chunked import chunked as chunked
+from ._chunked import chunked_value_and_grad as chunked_value_and_grad
 from ._select import ModelConfig as ModelConfig
 from ._sampling import pdf as pdf
 from ._sampling import sample as sample

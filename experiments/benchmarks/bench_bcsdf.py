@@ -14,6 +14,8 @@ Rows (ns per evaluation = time / N; one evaluation = one direction pair, all 3 R
   hairjax bcsdf (near field, h from the Mitsuba frame) forward and gradient w.r.t. all five
   parameters (eta, sigma_a[3], beta_m, beta_n, alpha), longitudinal="mitsuba" (Mitsuba's
   Bessel approximation, the like-for-like row) and the default "exact";
+  the default bcsdf through hairjax.chunked (--chunk pairs per compiled call; its gradient through
+  hairjax.chunked_value_and_grad, --grad-chunk pairs), the way to run large batches (docs/performance.md);
   hairjax bcsdf_far (default: 64-node quadrature over h), forward and gradient, in chunks, on the
   first --far-n pairs;
   Mitsuba llvm_ad_rgb eval (kernel only, data already on the Dr.Jit side) and its AD gradient;
@@ -34,6 +36,8 @@ ap.add_argument("--far-n", type=int, default=125_000,
                 help="pairs for bcsdf_far (default 1.25e5: 64 nodes each make it ~60x the near-field work; "
                 "--far-n 1000000 for the full set)")
 ap.add_argument("--far-chunk", type=int, default=62_500, help="pairs per bcsdf_far call (memory bound)")
+ap.add_argument("--chunk", type=int, default=1 << 18, help="pairs per call for the hairjax.chunked forward row (default 2^18)")
+ap.add_argument("--grad-chunk", type=int, default=1 << 16, help="pairs per call for hairjax.chunked_value_and_grad (default 2^16)")
 ap.add_argument("--no-far", action="store_true")
 ap.add_argument("--no-numpy", action="store_true")
 ap.add_argument("--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts")
@@ -116,6 +120,10 @@ def compiled(fn, *example):
     return c, time.perf_counter() - t0
 
 
+def _sum_loss(prm, a, b, c):
+    return hairjax.bcsdf(prm, a, b, c).sum()
+
+
 def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     params = hair_params(dtype)
     wo_j, wi_j, h_j = (jnp.asarray(x, dtype) for x in (wo, wi, h))
@@ -147,6 +155,23 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
         if longitudinal == "mitsuba":
             out["values"] = np.asarray(f(params, wo_j, wi_j, h_j), np.float64)
             out["grad"] = g(params, wo_j, wi_j, h_j)
+    # The same default model in cache-sized compiled calls (hairjax.chunked, docs/performance.md);
+    # compile time here is the first call (both chunk shapes), not a separate lower/compile.
+    chunk = args.chunk
+    run_c = hairjax.chunked(hairjax.bcsdf, chunk=chunk)
+    t0 = time.perf_counter()
+    jax.block_until_ready(run_c(params, wo_j, wi_j, h_j))
+    tc_f = time.perf_counter() - t0
+    loss_c = _sum_loss
+    t0 = time.perf_counter()
+    jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk))
+    tc_g = time.perf_counter() - t0
+    t_f = median_time(lambda: run_c(params, wo_j, wi_j, h_j).block_until_ready(), reps)
+    t_g = median_time(lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)), reps)
+    key = "chunked"
+    rows.append((f"hairjax chunked[{chunk}] bcsdf[exact] forward", dtype, t_f / n * 1e9, tc_f))
+    rows.append((f"hairjax chunked[{args.grad_chunk}] bcsdf[exact] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
+    out[key] = (t_f / n, t_g / n)
     if not args.no_far:
         m = args.far_chunk
         chunks = max(1, min(n, args.far_n) // m)
@@ -248,13 +273,13 @@ def main():
             npy[dt] = bench_numpy(wi_m, wo_m, n, reps, rows, dt)
 
     print()
-    print(f"{'row':<52} {'dtype':<8} {'ns/eval':>10} {'compile s':>10}")
+    print(f"{'row':<60} {'dtype':<8} {'ns/eval':>10} {'compile s':>10}")
     for name, dt, ns, tc in rows:
-        print(f"{name:<52} {dt:<8} {ns:>10.1f} {tc:>10.2f}")
+        print(f"{name:<60} {dt:<8} {ns:>10.1f} {tc:>10.2f}")
 
     print("\nratios (same process, same pairs)")
     for dt, r in hj.items():
-        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "far"):
+        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "chunked", "far"):
             if key not in r:
                 continue
             tf, tg = r[key]

@@ -1,0 +1,97 @@
+"""Large batches in cache-sized compiled calls (docs/performance.md).
+
+XLA on CPU writes a kernel's shared intermediates to memory (~26 arrays per evaluation for
+:func:`hairjax.bcsdf`, ~130 for its gradient). One call on 1e6 direction pairs makes those
+arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the call
+becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^16 (gradient), each call's
+arrays stay in cache and both cores still share every call (measured at 1e6 pairs: forward
+~2.3x, gradient ~2x faster; docs/performance.md). A ``lax.map`` over chunks inside one program does not do this: XLA runs a loop
+body on one core.
+
+These drivers are for eager use (outside ``jit``): they dispatch one compiled call per chunk.
+Inside your own ``jit`` or ``grad``, call the function directly.
+"""
+
+import weakref
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Sized so that one call's intermediates fit the 32 MB L3 cache: ~26 arrays per pair forward
+# (2^18 pairs = 27 MB in float32), ~130 for the gradient (2^16 pairs = 33 MB).
+FORWARD_CHUNK = 1 << 18
+GRADIENT_CHUNK = 1 << 16
+
+_jitted = weakref.WeakKeyDictionary()
+_value_and_grad = weakref.WeakKeyDictionary()
+
+
+def _cached(cache, fn, make):
+    """``make(fn)`` once per function object, so repeated calls reuse its executables."""
+    try:
+        return cache[fn]
+    except (KeyError, TypeError):  # TypeError: not weak-referenceable, used uncached
+        pass
+    out = make(fn)
+    try:
+        cache[fn] = out
+    except TypeError:
+        pass
+    return out
+
+
+def _split(arrays, chunk):
+    """Leading-axis slices of equal-length arrays: [(a[i:i+chunk], b[i:i+chunk], ...), ...]."""
+    if not isinstance(chunk, (int, np.integer)) or isinstance(chunk, bool) or chunk < 1:
+        raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
+    if not arrays:
+        raise ValueError("give at least one per-sample array")
+    arrays = [jnp.asarray(a) for a in arrays]
+    sized = [(k, a) for k, a in enumerate(arrays) if a.ndim > 0]
+    if not sized:
+        raise ValueError("at least one argument must have a leading sample axis (all are scalars)")
+    k0, a0 = sized[0]
+    n = a0.shape[0]
+    for k, a in sized[1:]:
+        if a.shape[0] != n:
+            raise ValueError(f"per-sample argument {k} has {a.shape[0]} samples along axis 0, argument {k0} has {n}")
+    # Scalars (e.g. one h for all pairs) go to every chunk unchanged.
+    return n, [tuple(a[i:i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
+
+
+def chunked(fn, *, chunk: int = FORWARD_CHUNK):
+    """``fn(params, *arrays)`` evaluated over the leading axis of ``arrays`` in compiled chunks.
+
+    ``fn`` maps per-sample arrays (leading axis = samples; scalars are passed to every chunk)
+    to an output with the same leading axis, e.g. :func:`hairjax.bcsdf` or ``functools.partial(hairjax.bcsdf_far, order=32)``.
+    Returns a function of ``(params, *arrays)`` whose result equals ``fn(params, *arrays)``:
+    chunks of ``chunk`` samples (the last one shorter, compiled once more) are evaluated by
+    one jitted call each and concatenated.
+    """
+
+    def run(params, *arrays):
+        _, parts = _split(arrays, chunk)
+        f = _cached(_jitted, fn, jax.jit)
+        return jnp.concatenate([f(params, *part) for part in parts], axis=0)
+
+    return run
+
+
+def chunked_value_and_grad(loss, params, *arrays, chunk: int = GRADIENT_CHUNK):
+    """Value and gradient w.r.t. ``params`` of a loss that sums over samples, in compiled chunks.
+
+    ``loss(params, *arrays)`` must be a scalar that is a sum of per-sample terms (e.g.
+    ``jnp.sum(w * (hairjax.bcsdf(p, wo, wi, h) - target) ** 2)`` with w and target among the
+    arrays), so that the total is the sum over chunks. Returns ``(value, grad)`` as
+    ``jax.value_and_grad(loss)(params, *arrays)`` would, with ``grad`` shaped like ``params``.
+    """
+    _, parts = _split(arrays, chunk)
+    vg = _cached(_value_and_grad, loss, lambda f: jax.jit(jax.value_and_grad(f)))
+    value, grad = vg(params, *parts[0])
+    for part in parts[1:]:
+        v, g = vg(params, *part)
+        value = value + v
+        grad = jax.tree.map(jnp.add, grad, g)
+    return value, grad
+
