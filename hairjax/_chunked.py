@@ -19,9 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 
 # Sized so that one call's intermediates fit the 32 MB L3 cache: ~26 arrays per pair forward
-# (2^18 pairs = 27 MB in float32), ~130 for the gradient (2^16 pairs = 33 MB).
+# (2^18 float32 pairs = 27 MB), ~130 for the gradient (2^16 pairs = 33 MB); halved for float64.
 FORWARD_CHUNK = 1 << 18
 GRADIENT_CHUNK = 1 << 16
+
+
+def _default_chunk(float32_chunk, arrays):
+    itemsize = max((jnp.asarray(a).dtype.itemsize for a in arrays if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)), default=4)
+    return max(1, float32_chunk * 4 // itemsize)
 
 _jitted = weakref.WeakKeyDictionary()
 _value_and_grad = weakref.WeakKeyDictionary()
@@ -60,33 +65,35 @@ def _split(arrays, chunk):
     return n, [tuple(a[i:i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
 
 
-def chunked(fn, *, chunk: int = FORWARD_CHUNK):
+def chunked(fn, *, chunk=None):
     """``fn(params, *arrays)`` evaluated over the leading axis of ``arrays`` in compiled chunks.
 
     ``fn`` maps per-sample arrays (leading axis = samples; scalars are passed to every chunk)
     to an output with the same leading axis, e.g. :func:`hairjax.bcsdf` or ``functools.partial(hairjax.bcsdf_far, order=32)``.
     Returns a function of ``(params, *arrays)`` whose result equals ``fn(params, *arrays)``:
     chunks of ``chunk`` samples (the last one shorter, compiled once more) are evaluated by
-    one jitted call each and concatenated.
+    one jitted call each and concatenated. ``chunk=None``: 2^18 pairs in float32, 2^17 in
+    float64 (the intermediates of one call then fit this CPU's 32 MB L3 cache).
     """
 
     def run(params, *arrays):
-        _, parts = _split(arrays, chunk)
+        _, parts = _split(arrays, _default_chunk(FORWARD_CHUNK, arrays) if chunk is None else chunk)
         f = _cached(_jitted, fn, jax.jit)
         return jnp.concatenate([f(params, *part) for part in parts], axis=0)
 
     return run
 
 
-def chunked_value_and_grad(loss, params, *arrays, chunk: int = GRADIENT_CHUNK):
+def chunked_value_and_grad(loss, params, *arrays, chunk=None):
     """Value and gradient w.r.t. ``params`` of a loss that sums over samples, in compiled chunks.
 
     ``loss(params, *arrays)`` must be a scalar that is a sum of per-sample terms (e.g.
     ``jnp.sum(w * (hairjax.bcsdf(p, wo, wi, h) - target) ** 2)`` with w and target among the
     arrays), so that the total is the sum over chunks. Returns ``(value, grad)`` as
     ``jax.value_and_grad(loss)(params, *arrays)`` would, with ``grad`` shaped like ``params``.
+    ``chunk=None``: 2^16 samples in float32, 2^15 in float64.
     """
-    _, parts = _split(arrays, chunk)
+    _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)
     vg = _cached(_value_and_grad, loss, lambda f: jax.jit(jax.value_and_grad(f)))
     value, grad = vg(params, *parts[0])
     for part in parts[1:]:

@@ -36,8 +36,8 @@ ap.add_argument("--far-n", type=int, default=125_000,
                 help="pairs for bcsdf_far (default 1.25e5: 64 nodes each make it ~60x the near-field work; "
                 "--far-n 1000000 for the full set)")
 ap.add_argument("--far-chunk", type=int, default=62_500, help="pairs per bcsdf_far call (memory bound)")
-ap.add_argument("--chunk", type=int, default=1 << 18, help="pairs per call for the hairjax.chunked forward row (default 2^18)")
-ap.add_argument("--grad-chunk", type=int, default=1 << 16, help="pairs per call for hairjax.chunked_value_and_grad (default 2^16)")
+ap.add_argument("--chunk", type=int, default=None, help="pairs per call for the hairjax.chunked forward row (default: the library's, 2^18 float32 / 2^17 float64)")
+ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^16 / 2^15)")
 ap.add_argument("--no-far", action="store_true")
 ap.add_argument("--no-numpy", action="store_true")
 ap.add_argument("--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts")
@@ -169,8 +169,8 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     t_f = median_time(lambda: run_c(params, wo_j, wi_j, h_j).block_until_ready(), reps)
     t_g = median_time(lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)), reps)
     key = "chunked"
-    rows.append((f"hairjax chunked[{chunk}] bcsdf[exact] forward", dtype, t_f / n * 1e9, tc_f))
-    rows.append((f"hairjax chunked[{args.grad_chunk}] bcsdf[exact] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
+    rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward", dtype, t_f / n * 1e9, tc_f))
+    rows.append((f"hairjax chunked[{args.grad_chunk or 'default'}] bcsdf[exact] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
     out[key] = (t_f / n, t_g / n)
     if not args.no_far:
         m = args.far_chunk
