@@ -2,9 +2,11 @@
 
 Run: python experiments/benchmarks/bench_parts.py   (float32, 1e6 elements, min of 5)
 Prints ns per element for jnp.arctan2 vs hairjax's polynomial atan2 and other primitives,
-then the near-field kernel with 1 vs 3 channels and with / without input validation.
+then the near-field kernel with 1 vs 3 channels and with / without input validation, and the
+number of N-element arrays XLA writes in the forward and gradient programs.
 """
 
+import re
 import time
 
 import jax
@@ -28,6 +30,12 @@ def timed(fn, *args, reps=5):
         jax.block_until_ready(f(*args))
         best = min(best, time.perf_counter() - t)
     return best / N * 1e9
+
+
+def materialised_arrays(fn, *args):
+    """How many arrays of N elements the compiled program holds (inputs and output included)."""
+    text = jax.jit(fn).lower(*args).compile().as_text().split("ENTRY")[1]
+    return len(re.findall(r"= f32\[%d[,\]]" % N, text))
 
 
 def unit(rng):
@@ -63,6 +71,12 @@ def main():
     print(f"  bcsdf, 3 channels (validated)     {timed(hairjax.bcsdf, p3, wo, wi, h):7.1f}")
     print(f"  kernel, 3 channels (unvalidated)  {timed(kernel_unchecked, p3, wo, wi, h):7.1f}")
     print(f"  kernel, 1 channel (unvalidated)   {timed(kernel_unchecked, p1, wo, wi, h):7.1f}")
+    # XLA on CPU writes every expensive op with several uses (and every per-sample value the
+    # channel loop reads) to memory: count the N-element arrays of the optimised programs.
+    grad = jax.grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum())
+    print("N-element arrays in XLA's optimised program (bcsdf, float32, docs/performance.md):")
+    for name, fn in (("forward", hairjax.bcsdf), ("gradient w.r.t. all parameters", grad)):
+        print(f"  {name:32s} {materialised_arrays(fn, p3, wo, wi, h):5d}")
 
 
 if __name__ == "__main__":
