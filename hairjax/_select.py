@@ -133,6 +133,27 @@ def sample_params(ranges: dict, n: int, seed: int = 0):
     return out
 
 
+def corner_params(ranges: dict):
+    """The range's low-roughness corners: lowest beta_m and beta_n, with the lowest and the
+    highest sigma_a (other fields at their midpoints). Narrow lobes are where a fixed
+    quadrature order aliases, and light fibers where high p_max matters: random draws can
+    miss them (a far-field choice made without them failed its tolerance on held-out draws,
+    experiments/select_examples.py)."""
+    base = HairParams()
+    kw = {}
+    for name in ("eta", "beta_m", "beta_n", "alpha"):
+        if name in ranges:
+            lo, hi = (np.asarray(b, float) for b in ranges[name])
+            kw[name] = lo if name in ("beta_m", "beta_n") else 0.5 * (lo + hi)
+        else:
+            kw[name] = np.asarray(getattr(base, name))
+    if "sigma_a" not in ranges:
+        return [HairParams(sigma_a=np.asarray(base.sigma_a), **kw)]
+    lo, hi = (np.asarray(b, float) for b in ranges["sigma_a"])
+    lo, hi = np.broadcast_arrays(lo, hi)
+    return [HairParams(sigma_a=lo, **kw), HairParams(sigma_a=hi, **kw)]
+
+
 def _stack(params_list):
     """Parameter samples stacked on a leading axis, with a unit axis to broadcast over the pairs."""
     fields = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
@@ -163,8 +184,9 @@ def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor
     return float(np.max(e))
 
 
-def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 16, reps: int = 3) -> float:
-    """ns per evaluation of the jitted configuration on ``pairs`` random pairs (median of ``reps``)."""
+def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 16, reps: int = 5) -> float:
+    """ns per evaluation of the jitted configuration on ``pairs`` random pairs (best of ``reps``:
+    on a shared machine the minimum is the least disturbed figure)."""
     wo, wi, h = probe_pairs(pairs, seed=123)
     dt = config.dtype
     args = (jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), params), jnp.asarray(wo, dt), jnp.asarray(wi, dt), jnp.asarray(h, dt))
@@ -178,7 +200,7 @@ def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 1
         t0 = time.perf_counter()
         fn(*args).block_until_ready()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)) / pairs * 1e9
+    return float(np.min(ts)) / pairs * 1e9
 
 
 def _as_list(params):
@@ -218,7 +240,8 @@ def select_model(
       params: the scene's parameters: a :class:`HairParams` (optionally with a leading batch
         axis), a list of them, or a dict of ranges ``{"beta_m": (0.1, 0.3), "sigma_a":
         ((1, 2, 4), (3, 5, 8)), ...}`` (fields left out keep ``HairParams()`` defaults) from
-        which ``samples`` parameter sets are drawn. ``None``: the defaults.
+        which ``samples`` parameter sets are drawn, plus the range's low-roughness corners
+        (:func:`corner_params`). ``None``: the defaults.
       field: "near" (:func:`hairjax.bcsdf`) or "far" (:func:`hairjax.bcsdf_far`).
       pairs: probe direction pairs (random on the sphere, h uniform) per parameter sample.
       floor: absolute floor of the relative error (bracket units).
@@ -237,7 +260,7 @@ def select_model(
     if params is None:
         params_list = [HairParams()]
     elif isinstance(params, dict):
-        params_list = sample_params(params, samples, seed)
+        params_list = sample_params(params, samples, seed) + corner_params(params)
     else:
         params_list = _as_list(params)
     wo, wi, h = probe_pairs(pairs, seed)

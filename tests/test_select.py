@@ -51,3 +51,17 @@ def test_config_is_callable_and_validates():
         select_model(0.0)
     with pytest.raises(ValueError):
         select_model(1e-2, field="sideways")
+
+
+BROWN = dict(sigma_a=((0.4, 0.7, 1.3), (0.7, 1.1, 2.2)), beta_m=(0.25, 0.4), beta_n=(0.25, 0.45))
+
+
+def test_far_field_selection_probes_the_low_roughness_corner():
+    """Expected: held-out error (reference quadrature, parameters not used in the selection)
+    <= tol. Regression: from random draws alone the selection chose 32 nodes for this range
+    and missed the tolerance on held-out draws (1.3e-2, experiments/select_examples.py); the
+    probe set now includes the range's low-roughness corners, where fixed orders alias."""
+    tol = 1e-2
+    sel = select_model(tol, params=BROWN, field="far", samples=4, pairs=192, time_best=1, time_pairs=1 << 10)
+    assert sel.error <= 0.5 * tol
+    assert _held_out_error(sel.config, BROWN) <= tol
