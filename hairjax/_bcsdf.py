@@ -15,7 +15,6 @@ One kernel (:func:`lobe_terms`) computes every per-sample quantity once; the dri
 
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -97,14 +96,13 @@ def combine(m_lobes, an_terms, residual: bool):
 def lobe_sum(params: HairParams, m_lobes, n_lobes, geometry, residual: bool):
     """sum_p (M_p N_p) A_p + M_res A_res / (2 pi), channels last, from per-sample parts.
 
-    The per-sample products w_p = M_p N_p and the path geometry are computed once and put
-    behind an optimization barrier: otherwise XLA fuses them into the (..., C) output loop
-    and recomputes every per-sample quantity once per channel (about 2x the cost for RGB,
-    docs/performance.md). Only the absorption exp(-sigma_a l) is per channel.
+    The lobes and the path geometry carry no channel axis; only the absorption
+    exp(-sigma_a l) is spread over sigma_a's channels (docs/performance.md: what XLA on CPU
+    writes to memory for the (..., C) loop, and why an optimisation barrier here changes
+    nothing).
     """
     w = [m * n for m, n in zip(m_lobes, n_lobes)]
     w_res = m_lobes[len(n_lobes)] * (1.0 / (2.0 * PI))
-    w, w_res, geometry = jax.lax.optimization_barrier((w, w_res, geometry))
     pf = absorb(geometry, params.sigma_a, channel_axis=True)
     total = 0.0
     for p, w_p in enumerate(w):
