@@ -5,7 +5,7 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._validate import beta_rule, check_beta, check_eta, check_finite, check_sigma_a, eta_rule, finite_rule, sigma_a_rule
+from ._validate import beta_rule, check, eta_rule, finite_rule, sigma_a_rule
 
 # pbrt-v3/v4's default hair: eumelanin concentration 1.3 times pbrt's eumelanin coefficients.
 _DEFAULT_SIGMA_A = (1.3 * 0.419, 1.3 * 0.697, 1.3 * 1.37)
@@ -51,23 +51,15 @@ class HairParams(eqx.Module):
         return self.sigma_a.shape[-1]
 
 
+# Each field's value rule (hairjax._validate), in field order: one table for both checks below.
+_FIELD_RULES = (("eta", eta_rule), ("sigma_a", sigma_a_rule), ("beta_m", beta_rule), ("beta_n", beta_rule), ("alpha", finite_rule))
+
+
 def params_rules(params: HairParams):
     """The (bad, message) rules of every field, for :func:`hairjax._validate.checked`."""
-    return [
-        eta_rule(params.eta, "params.eta"),
-        sigma_a_rule(params.sigma_a, "params.sigma_a"),
-        beta_rule(params.beta_m, "params.beta_m"),
-        beta_rule(params.beta_n, "params.beta_n"),
-        finite_rule(params.alpha, "params.alpha"),
-    ]
+    return [rule(getattr(params, name), f"params.{name}") for name, rule in _FIELD_RULES]
 
 
 def validate_params(params: HairParams) -> HairParams:
     """Return ``params`` with run-time checks that name the offending field and its range."""
-    return HairParams(
-        check_eta(params.eta, "params.eta"),
-        check_sigma_a(params.sigma_a, "params.sigma_a"),
-        check_beta(params.beta_m, "params.beta_m"),
-        check_beta(params.beta_n, "params.beta_n"),
-        check_finite(params.alpha, "params.alpha"),
-    )
+    return HairParams(*(check(getattr(params, name), rule, f"params.{name}") for name, rule in _FIELD_RULES))

@@ -61,42 +61,43 @@ def unit_interval_rule(u, name):
     return ~((u >= 0.0) & (u <= 1.0)), _message(name, "finite and in [0, 1]")
 
 
-def _check(x, rule, *args):
+def check(x, rule, *args):
+    """``x`` with a run-time check of ``rule(x, *args)`` (raises its message eagerly or under jit)."""
     x = jnp.asarray(x)
     bad, message = rule(x, *args)
     return eqx.error_if(x, jnp.any(bad), message)
 
 
 def check_eta(eta, name="eta"):
-    return _check(eta, eta_rule, name)
+    return check(eta, eta_rule, name)
 
 
 def check_sigma_a(sigma_a, name="sigma_a"):
-    return _check(sigma_a, sigma_a_rule, name)
+    return check(sigma_a, sigma_a_rule, name)
 
 
 def check_h(h, name="h"):
-    return _check(h, h_rule, name)
+    return check(h, h_rule, name)
 
 
 def check_theta(theta, name="theta"):
-    return _check(theta, theta_rule, name)
+    return check(theta, theta_rule, name)
 
 
 def check_beta(beta, name):
-    return _check(beta, beta_rule, name)
+    return check(beta, beta_rule, name)
 
 
 def check_finite(x, name):
-    return _check(x, finite_rule, name)
+    return check(x, finite_rule, name)
 
 
 def check_direction(w, name):
-    return _check(w, direction_rule, name)
+    return check(w, direction_rule, name)
 
 
 def check_unit_interval(u, name):
-    return _check(u, unit_interval_rule, name)
+    return check(u, unit_interval_rule, name)
 
 
 def checked(out, rules):
