@@ -226,7 +226,8 @@ def _params_from_args(args):
         ph = 0.0 if args.pheomelanin is None else args.pheomelanin
         sigma_a = [float(x) for x in np.asarray(sigma_a_from_melanin(float(eu), float(ph)))]
     checks = [("--eta", args.eta, lambda v: v >= 1, ">= 1"), ("--beta-m", args.beta_m, lambda v: 0 < v <= 1, "in (0, 1]"),
-              ("--beta-n", args.beta_n, lambda v: 0 < v <= 1, "in (0, 1]"), ("--scale", args.scale, lambda v: v > 0, "> 0")]
+              ("--beta-n", args.beta_n, lambda v: 0 < v <= 1, "in (0, 1]"), ("--scale", args.scale, lambda v: v > 0, "> 0"),
+              ("--alpha-deg", args.alpha_deg, lambda v: True, "finite")]
     for name, v, ok, rng in checks:
         if not (math.isfinite(v) and ok(v)):
             raise InputError(f"{name} must be {rng}, got {v}")

@@ -123,6 +123,9 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert "key=value" in capsys.readouterr().err
     assert cli.main(["simulate", "--out", str(tmp_path / "s.csv"), "--beta-m", "1.5"]) == 2
     assert "--beta-m must be in (0, 1]" in capsys.readouterr().err
+    # a value the library would reject deep inside (a run-time error, exit 1) is caught here
+    assert cli.main(["simulate", "--out", str(tmp_path / "s.csv"), "--alpha-deg", "nan"]) == 2
+    assert "--alpha-deg must be finite" in capsys.readouterr().err
     broken = tmp_path / "broken.json"
     broken.write_text(json.dumps({"params": {"eta": 0.5}}))
     assert cli.main(["export", str(broken), "--to", "pbrt"]) == 2
