@@ -13,12 +13,12 @@ import tempfile
 
 import numpy as np
 
-from ._params import HairParams
+from ._params import _DEFAULT_SIGMA_A, HairParams
 
 # A typical brown human hair: eumelanin 1.3 (pbrt's "brown"), sigma_a = 1.3 (0.419, 0.697,
 # 1.37) per unit radius; eta 1.55 (keratin); Marschner 2003's R lobe shift 2 alpha ~ 5 deg;
 # roughness in pbrt's typical range.
-BROWN_HAIR = dict(eta=1.55, sigma_a=(1.3 * 0.419, 1.3 * 0.697, 1.3 * 1.37), beta_m=0.25, beta_n=0.3, alpha_deg=2.5)
+BROWN_HAIR = dict(eta=1.55, sigma_a=_DEFAULT_SIGMA_A, beta_m=0.25, beta_n=0.3, alpha_deg=2.5)
 BROWN_SCALE = 2.5  # the "unknown" calibration factor of the simulated instrument
 
 

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._azimuthal import azimuthal_scale
-from ._bcsdf import bcsdf_far
+from ._bcsdf import REFERENCE_ORDER, REFERENCE_PANELS, bcsdf_far
 from ._longitudinal import longitudinal_variance
 from ._params import HairParams, validate_params
 from .io import Measurements, direction
@@ -158,7 +158,7 @@ def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="q
     ti, pi_ = np.asarray(geometry["theta_i"]), np.asarray(geometry["phi_i"])
     to, po = np.asarray(geometry["theta_o"]), np.asarray(geometry["phi_o"])
     n = ti.shape[0]
-    nodes = 4096 if azimuthal == "reference" else order
+    nodes = REFERENCE_ORDER * REFERENCE_PANELS if azimuthal == "reference" else order
     # Chunks of one shape (one compilation) holding ~2e6 node evaluations each.
     chunk = int(max(1, min(n, 2_000_000 // (r.size * nodes))))
     out = []

@@ -56,7 +56,7 @@ def sigma_a_per_length(sigma_a_per_radius_, radius):
 
 
 def _values(source):
-    """(eta, sigma_a list, beta_m, beta_n, alpha_deg, melanin dict | None, channels) from a result."""
+    """(eta, sigma_a list, beta_m, beta_n, alpha_deg, channels) from a result."""
     from ._fit import FitResult
     from ._params import HairParams
     from .io import check_result
@@ -65,14 +65,11 @@ def _values(source):
         source = source.to_dict()
     if isinstance(source, HairParams):
         return (float(source.eta), [float(x) for x in np.asarray(source.sigma_a).reshape(-1)], float(source.beta_m),
-                float(source.beta_n), math.degrees(float(source.alpha)), None, None)
+                float(source.beta_n), math.degrees(float(source.alpha)), None)
     if isinstance(source, dict):
         p = check_result(source)["params"]
-        mel = None
-        if "eumelanin" in p and "pheomelanin" in p:
-            mel = {"eumelanin": float(p["eumelanin"]), "pheomelanin": float(p["pheomelanin"])}
         return (float(p["eta"]), [float(x) for x in p["sigma_a"]], float(p["beta_m"]), float(p["beta_n"]),
-                float(p["alpha_deg"]), mel, source.get("channels"))
+                float(p["alpha_deg"]), source.get("channels"))
     raise TypeError(f"expected HairParams, FitResult or a result dict, got {type(source).__name__}")
 
 
@@ -101,7 +98,7 @@ def _fmt(x):
 
 def to_pbrt(source, *, wavelengths=None):
     """A pbrt-v4 ``Material "hair"`` line (RGB, or a piecewise-linear spectrum over ``wavelengths``)."""
-    eta, sigma_a, beta_m, beta_n, alpha_deg, _, channels = _values(source)
+    eta, sigma_a, beta_m, beta_n, alpha_deg, channels = _values(source)
     wl = _wavelengths(sigma_a, channels, wavelengths)
     if wl is None:
         sig = f'"rgb sigma_a" [ {" ".join(_fmt(s) for s in sigma_a)} ]'
@@ -116,7 +113,7 @@ def to_pbrt(source, *, wavelengths=None):
 
 def to_mitsuba(source, *, wavelengths=None):
     """A Mitsuba 3 ``hair`` BSDF dictionary for ``mi.load_dict`` (``ext_ior`` = 1, tilt in degrees)."""
-    eta, sigma_a, beta_m, beta_n, alpha_deg, _, channels = _values(source)
+    eta, sigma_a, beta_m, beta_n, alpha_deg, channels = _values(source)
     wl = _wavelengths(sigma_a, channels, wavelengths)
     if wl is None:
         sig = {"type": "rgb", "value": [float(s) for s in sigma_a]}
@@ -166,7 +163,7 @@ def to_blender(source):
     approximate ``melanin`` alternative (Blender's own pigment constants, with its relative
     error in sigma_a), and ``python``: lines to paste into Blender's console.
     """
-    eta, sigma_a, beta_m, beta_n, alpha_deg, _, _ = _values(source)
+    eta, sigma_a, beta_m, beta_n, alpha_deg, _ = _values(source)
     if len(sigma_a) != 3:
         raise ValueError(f"Blender takes an RGB absorption coefficient; sigma_a has {len(sigma_a)} channels")
     inputs = {
