@@ -116,21 +116,27 @@ def probe_pairs(n: int, seed: int = 0):
     return w[0], w[1], rng.uniform(-1.0, 1.0, n)
 
 
+_FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
+
+
+def _params_from_ranges(ranges: dict, pick):
+    """HairParams with ``pick(name, lo, hi)`` for every field in ``ranges`` (bounds as float
+    arrays, broadcast together) and ``HairParams()``'s value for the others."""
+    base = HairParams()
+    kw = {}
+    for name in _FIELDS:
+        if name in ranges:
+            lo, hi = np.broadcast_arrays(*(np.asarray(b, float) for b in ranges[name]))
+            kw[name] = pick(name, lo, hi)
+        else:
+            kw[name] = np.asarray(getattr(base, name))
+    return HairParams(**kw)
+
+
 def sample_params(ranges: dict, n: int, seed: int = 0):
     """n HairParams drawn uniformly from ``ranges`` (field -> (lo, hi); sigma_a may give (3,) bounds)."""
     rng = np.random.default_rng(seed)
-    base = HairParams()
-    out = []
-    for _ in range(n):
-        kw = {}
-        for name in ("eta", "sigma_a", "beta_m", "beta_n", "alpha"):
-            if name in ranges:
-                lo, hi = (np.asarray(b, float) for b in ranges[name])
-                kw[name] = lo + (hi - lo) * rng.random(np.broadcast(lo, hi).shape)
-            else:
-                kw[name] = np.asarray(getattr(base, name))
-        out.append(HairParams(**kw))
-    return out
+    return [_params_from_ranges(ranges, lambda _, lo, hi: lo + (hi - lo) * rng.random(lo.shape)) for _ in range(n)]
 
 
 def corner_params(ranges: dict):
@@ -139,19 +145,16 @@ def corner_params(ranges: dict):
     quadrature order aliases, and light fibers where high p_max matters: random draws can
     miss them (a far-field choice made without them failed its tolerance on held-out draws,
     experiments/select_examples.py)."""
-    base = HairParams()
-    kw = {}
-    for name in ("eta", "beta_m", "beta_n", "alpha"):
-        if name in ranges:
-            lo, hi = (np.asarray(b, float) for b in ranges[name])
-            kw[name] = lo if name in ("beta_m", "beta_n") else 0.5 * (lo + hi)
-        else:
-            kw[name] = np.asarray(getattr(base, name))
-    if "sigma_a" not in ranges:
-        return [HairParams(sigma_a=np.asarray(base.sigma_a), **kw)]
-    lo, hi = (np.asarray(b, float) for b in ranges["sigma_a"])
-    lo, hi = np.broadcast_arrays(lo, hi)
-    return [HairParams(sigma_a=lo, **kw), HairParams(sigma_a=hi, **kw)]
+    def corner(sigma_end):
+        def pick(name, lo, hi):
+            if name in ("beta_m", "beta_n"):
+                return lo
+            if name == "sigma_a":
+                return lo if sigma_end == 0 else hi
+            return 0.5 * (lo + hi)
+        return _params_from_ranges(ranges, pick)
+
+    return [corner(0), corner(1)] if "sigma_a" in ranges else [corner(0)]
 
 
 def _stack(params_list):
