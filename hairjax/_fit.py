@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import math
 import time
 
@@ -42,7 +43,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from ._attenuation import attenuation_from_factors, exit_azimuth_kernel, path_factors, residual_from_factors
 from ._azimuthal import DETECTORS, azimuthal_scale, np_near
-from ._bcsdf import LONGITUDINAL, direction_angles, gamma_nodes, longitudinal_lobes
+from ._bcsdf import LONGITUDINAL, combine, direction_angles, gamma_nodes, longitudinal_lobes
 from ._color import EUMELANIN_SIGMA_A, PHEOMELANIN_SIGMA_A, eumelanin_spectrum, pheomelanin_spectrum
 from ._params import HairParams
 from ._safe import PI
@@ -275,17 +276,10 @@ def _longitudinal_terms(beta_m, alpha, g: Geometry, *, p_max, longitudinal):
     return longitudinal_lobes(params, g.sin_o, g.cos_o, g.sin_i, g.cos_i, p_max=p_max, longitudinal=longitudinal)
 
 
-def _combine(m_terms, an_terms):
-    total = 0.0
-    for m, an in zip(m_terms, an_terms):
-        total = total + m[..., None] * an
-    return total
-
-
 def _far_impl(eta, sigma_a, beta_m, beta_n, alpha, g, order, p_max, longitudinal, detector):
     an = _azimuthal_terms(eta, sigma_a, beta_n, g, order=order, p_max=p_max, detector=detector)
     m = _longitudinal_terms(beta_m, alpha, g, p_max=p_max, longitudinal=longitudinal)
-    return _combine(m, an)
+    return combine(m, an, True)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8, 9))
@@ -341,14 +335,14 @@ def _far_jvp(order, p_max, longitudinal, detector, primals, tangents):
     an_e.append(res_e[:, None, :])
     an_s.append(res_s[:, None, :])
     an_b.append(jnp.zeros_like(res)[:, None, :])
-    y = _combine(m, an)
+    y = combine(m, an, True)
     dy = jnp.zeros_like(y)
     for t, piece in ((d_eta, an_e), (d_sigma, an_s), (d_bn, an_b)):
         if not isinstance(t, SymbolicZero):
-            dy = dy + _combine(m, piece) * t
+            dy = dy + combine(m, piece, True) * t
     for k, t in enumerate((d_bm, d_alpha)):
         if not isinstance(t, SymbolicZero):
-            dy = dy + _combine([mt[k] for mt in m_t], an) * t
+            dy = dy + combine([mt[k] for mt in m_t], an, True) * t
     if not _is_zero(d_g):
         d_g = jax.tree.map(lambda t, x: jnp.zeros_like(x) if isinstance(t, SymbolicZero) else t, d_g, g,
                            is_leaf=lambda x: isinstance(x, SymbolicZero))
@@ -1182,13 +1176,6 @@ def _prepare(problem_channels, dtype, init, *, free, solver, loss, loss_scale, a
     return cfg, z_start
 
 
-_FIT_DEFAULTS = dict(
-    free=None, solver="lm", loss="linear", loss_scale=3.0, absorption="sigma_a", wavelengths=None, order=64, p_max=3,
-    longitudinal="exact", detector="logistic", starts=3, screen_samples=1024, screen_order=32, max_steps=256,
-    rtol=1e-5, atol=1e-7,
-)
-
-
 def fit(
     data,
     init=None,
@@ -1255,6 +1242,14 @@ def fit(
     seconds = time.perf_counter() - t0
     n_readings = problem.num_samples * problem.num_channels
     return _result_from_core(core, cfg.spec, cfg, problem.channels, problem.sigma_given, n_readings, seconds)
+
+
+# fit's options and their defaults, read from its signature (so the batch and objective
+# entry points cannot drift from it); aperture_deg belongs to the problem, not the fit.
+_FIT_DEFAULTS = {
+    name: p.default for name, p in inspect.signature(fit).parameters.items()
+    if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "aperture_deg"
+}
 
 
 def fit_batch(datasets, init=None, *, devices=None, **kwargs):
