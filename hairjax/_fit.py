@@ -1354,24 +1354,40 @@ class FitObjective:
         self.problem, self.cfg, self.z_start = problem, cfg, z_start
         spec, opts = cfg.spec, cfg.opts
         idx = np.asarray(spec.free_index)
-        args = (problem, z_start, spec, opts)
-        self._res = jax.jit(lambda zf: _residual(zf, args).reshape(-1))
-        self._jac = jax.jit(lambda zf: jax.jacfwd(_residual)(zf, args).reshape(-1, idx.size))
-        self._phys = jax.jit(lambda zf: spec.to_physical(_full_z(zf, z_start, spec)))
         z0 = z_start
         if cfg.init_scale:
             z0 = z0.at[spec.groups["scale"][0]].set(jnp.log(_linear_scale(problem, z0, spec, opts)))
         self.z0 = np.asarray(z0[idx])
         self.labels = [spec.labels()[i] for i in idx]
 
+    def _z(self, z):
+        return jnp.asarray(z, self.problem.value.dtype)
+
     def residual(self, z):
-        return np.asarray(self._res(jnp.asarray(z, self.problem.value.dtype)))
+        return np.asarray(_objective_residual(self._z(z), self.problem, self.z_start, self.cfg))
 
     def jacobian(self, z):
-        return np.asarray(self._jac(jnp.asarray(z, self.problem.value.dtype)))
+        return np.asarray(_objective_jacobian(self._z(z), self.problem, self.z_start, self.cfg))
 
     def physical(self, z):
-        return {k: np.asarray(v) for k, v in self._phys(jnp.asarray(z, self.problem.value.dtype)).items()}
+        return {k: np.asarray(v) for k, v in _objective_physical(self._z(z), self.z_start, self.cfg).items()}
+
+
+# Module-level and taking the problem as an argument: every FitObjective of one shape and
+# configuration shares one compilation, and the data are not baked into the program.
+@eqx.filter_jit
+def _objective_residual(zf, problem, z_start, cfg):
+    return _residual(zf, (problem, z_start, cfg.spec, cfg.opts)).reshape(-1)
+
+
+@eqx.filter_jit
+def _objective_jacobian(zf, problem, z_start, cfg):
+    return jax.jacfwd(_residual)(zf, (problem, z_start, cfg.spec, cfg.opts)).reshape(-1, zf.shape[0])
+
+
+@eqx.filter_jit
+def _objective_physical(zf, z_start, cfg):
+    return cfg.spec.to_physical(_full_z(zf, z_start, cfg.spec))
 
 
 def fit_objective(data, init=None, **kwargs) -> FitObjective:
