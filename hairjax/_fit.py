@@ -45,7 +45,7 @@ from ._attenuation import attenuation_from_factors, exit_azimuth_kernel, path_fa
 from ._azimuthal import DETECTORS, azimuthal_scale, np_near
 from ._bcsdf import LONGITUDINAL, combine, direction_angles, gamma_nodes, longitudinal_lobes
 from ._color import EUMELANIN_SIGMA_A, PHEOMELANIN_SIGMA_A, eumelanin_spectrum, pheomelanin_spectrum
-from ._params import HairParams
+from ._params import HairParams, value_problems
 from ._safe import PI
 from .io import Measurements
 
@@ -1112,19 +1112,10 @@ def _parse_init(init, spec):
 
 
 def _check_init_values(start):
-    problems = []
-    for k, v in start.items():
-        v = np.asarray(v, dtype=float)
-        if not np.all(np.isfinite(v)):
-            problems.append(f"init {k} must be finite, got {v}")
-        elif k == "eta" and not np.all(v > 1.0):
-            problems.append(f"init eta must be > 1, got {v}")
-        elif k in ("beta_m", "beta_n") and not np.all((v > 0) & (v <= 1)):
-            problems.append(f"init {k} must be in (0, 1], got {v}")
-        elif k in ("sigma_a", "eumelanin", "pheomelanin") and not np.all(v >= 0):
-            problems.append(f"init {k} must be >= 0, got {v}")
-        elif k == "scale" and not np.all(v > 0):
-            problems.append(f"init scale must be > 0, got {v}")
+    # The same ranges as HairParams (hairjax._params.VALUE_RANGES). A start on the open edge
+    # of the fit's unconstrained map (eta = 1, sigma_a = 0) begins a step inside it
+    # (FitLayout.from_physical).
+    problems = value_problems(start, "init ")
     if problems:
         raise ValueError("; ".join(problems))
 

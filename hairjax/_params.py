@@ -5,7 +5,7 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._validate import beta_rule, check, eta_rule, finite_rule, sigma_a_rule
+from ._validate import BETA, ETA, FINITE, NONNEGATIVE, POSITIVE, check, range_problem, range_rule
 
 # pbrt-v3/v4's default hair: eumelanin concentration 1.3 times pbrt's eumelanin coefficients.
 _DEFAULT_SIGMA_A = (1.3 * 0.419, 1.3 * 0.697, 1.3 * 1.37)
@@ -51,8 +51,33 @@ class HairParams(eqx.Module):
         return self.sigma_a.shape[-1]
 
 
-# Each field's value rule (hairjax._validate), in field order: one table for both checks below.
-_FIELD_RULES = (("eta", eta_rule), ("sigma_a", sigma_a_rule), ("beta_m", beta_rule), ("beta_n", beta_rule), ("alpha", finite_rule))
+# The allowed range of every physical value a user can give: the fields of HairParams, and
+# what fits and result files add (the fit's overall scale, melanin concentrations, the tilt
+# in degrees). One table for the run-time checks below, fit starts, result files and the CLI.
+VALUE_RANGES = {
+    "eta": ETA,
+    "sigma_a": NONNEGATIVE,
+    "beta_m": BETA,
+    "beta_n": BETA,
+    "alpha": FINITE,
+    "alpha_deg": FINITE,
+    "scale": POSITIVE,
+    "eumelanin": NONNEGATIVE,
+    "pheomelanin": NONNEGATIVE,
+}
+_FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
+_FIELD_RULES = tuple((name, range_rule(VALUE_RANGES[name])) for name in _FIELDS)
+
+
+def value_problems(values: dict, prefix: str = "", names: dict = None):
+    """Host-side range check of physical values (numbers or arrays) keyed as :data:`VALUE_RANGES`.
+
+    Returns the messages of the values out of range, each naming ``prefix + name`` (or
+    ``names[key]``) and its range; keys not in the table are left to the caller.
+    """
+    names = names or {}
+    found = (range_problem(v, VALUE_RANGES[k], names.get(k, prefix + k)) for k, v in values.items() if k in VALUE_RANGES)
+    return [m for m in found if m]
 
 
 def params_rules(params: HairParams):

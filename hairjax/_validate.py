@@ -12,8 +12,11 @@ split XLA's fused kernel and cost ~50 ns per evaluation of ``bcsdf``, a single c
 output ~10 ns (docs/performance.md).
 """
 
+from typing import Callable, NamedTuple
+
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 _HALF_PI = 1.5707963267948966
 
@@ -22,12 +25,49 @@ def _message(name, allowed):
     return f"{name} must be {allowed}"
 
 
+class Range(NamedTuple):
+    """An allowed range: ``inside(x)`` (elementwise, works on NumPy and JAX arrays) and its text.
+
+    Every value check of the package reads one of these: the run-time rules below (under
+    ``jit``) and the host-side checks of fit starts, result files and command-line values
+    (:func:`range_problem`), so the four cannot disagree.
+    """
+
+    inside: Callable
+    allowed: str
+
+
+ETA = Range(lambda x: x >= 1.0, "finite and in [1, inf)")
+NONNEGATIVE = Range(lambda x: x >= 0.0, "finite and in [0, inf)")
+POSITIVE = Range(lambda x: x > 0.0, "finite and in (0, inf)")
+BETA = Range(lambda x: (x > 0.0) & (x <= 1.0), "finite and in (0, 1]")
+FINITE = Range(lambda x: x == x, "finite")
+
+
+def range_rule(rng: Range):
+    """The run-time rule ``(bad, message)`` of a :class:`Range`."""
+
+    def rule(x, name):
+        return ~(jnp.isfinite(x) & rng.inside(x)), _message(name, rng.allowed)
+
+    return rule
+
+
+def range_problem(value, rng: Range, name):
+    """Host-side check (NumPy): None if every element of ``value`` is in ``rng``, else the message."""
+    v = np.asarray(value, dtype=float)
+    if np.all(np.isfinite(v) & rng.inside(v)):
+        return None
+    shown = v.tolist() if v.ndim else float(v)
+    return f"{_message(name, rng.allowed)}, got {shown}"
+
+
 def eta_rule(eta, name="eta"):
-    return ~(jnp.isfinite(eta) & (eta >= 1.0)), _message(name, "finite and in [1, inf)")
+    return range_rule(ETA)(eta, name)
 
 
 def sigma_a_rule(sigma_a, name="sigma_a"):
-    return ~(jnp.isfinite(sigma_a) & (sigma_a >= 0.0)), _message(name, "finite and in [0, inf)")
+    return range_rule(NONNEGATIVE)(sigma_a, name)
 
 
 def h_rule(h, name="h"):
@@ -40,12 +80,8 @@ def theta_rule(theta, name="theta"):
     return ~(jnp.abs(theta) <= limit), _message(name, "finite and in [-pi/2, pi/2]")
 
 
-def beta_rule(beta, name):
-    return ~((beta > 0.0) & (beta <= 1.0)), _message(name, "finite and in (0, 1]")
-
-
-def finite_rule(x, name):
-    return ~jnp.isfinite(x), _message(name, "finite")
+beta_rule = range_rule(BETA)
+finite_rule = range_rule(FINITE)
 
 
 def direction_rule(w, name):

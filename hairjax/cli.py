@@ -213,7 +213,7 @@ def cmd_fit(args, progress):
 
 def _params_from_args(args):
     from ._color import sigma_a_from_melanin
-    from ._params import HairParams
+    from ._params import HairParams, value_problems
 
     if args.sigma_a is not None and (args.eumelanin is not None or args.pheomelanin is not None):
         raise InputError("give either --sigma-a or --eumelanin/--pheomelanin, not both")
@@ -224,15 +224,16 @@ def _params_from_args(args):
 
         eu = 1.3 if args.eumelanin is None else args.eumelanin
         ph = 0.0 if args.pheomelanin is None else args.pheomelanin
+        problems = value_problems({"eumelanin": eu, "pheomelanin": ph}, "--")
+        if problems:
+            raise InputError("; ".join(problems))
         sigma_a = [float(x) for x in np.asarray(sigma_a_from_melanin(float(eu), float(ph)))]
-    checks = [("--eta", args.eta, lambda v: v >= 1, ">= 1"), ("--beta-m", args.beta_m, lambda v: 0 < v <= 1, "in (0, 1]"),
-              ("--beta-n", args.beta_n, lambda v: 0 < v <= 1, "in (0, 1]"), ("--scale", args.scale, lambda v: v > 0, "> 0"),
-              ("--alpha-deg", args.alpha_deg, lambda v: True, "finite")]
-    for name, v, ok, rng in checks:
-        if not (math.isfinite(v) and ok(v)):
-            raise InputError(f"{name} must be {rng}, got {v}")
-    if not all(s >= 0 for s in sigma_a):
-        raise InputError(f"--sigma-a must be >= 0, got {sigma_a}")
+    # The library's own ranges (hairjax._params.VALUE_RANGES), checked here so that a bad value
+    # is a usage error (exit 2) rather than the library's run-time error.
+    values = dict(eta=args.eta, sigma_a=sigma_a, beta_m=args.beta_m, beta_n=args.beta_n, scale=args.scale, alpha_deg=args.alpha_deg)
+    problems = value_problems(values, names={k: "--" + k.replace("_", "-") for k in values})
+    if problems:
+        raise InputError("; ".join(problems))
     return HairParams.from_degrees(eta=args.eta, sigma_a=sigma_a, beta_m=args.beta_m, beta_n=args.beta_n, alpha_deg=args.alpha_deg)
 
 

@@ -30,6 +30,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._params import value_problems
+
 ANGLE_COLUMNS = ("theta_i", "phi_i", "theta_o", "phi_o")
 MAX_REPORTED = 20
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -358,16 +360,14 @@ def check_result(result, *, source="<result>"):
             continue
         x = p[key]
         if key == "sigma_a":
-            if not isinstance(x, list) or not x or not all(ok(v) and v >= 0 for v in x):
-                problems.append(f"params.sigma_a must be a non-empty list of finite numbers >= 0, got {x!r}")
+            if not isinstance(x, list) or not x or not all(ok(v) for v in x):
+                problems.append(f"params.sigma_a must be a non-empty list of finite numbers, got {x!r}")
+                continue
         elif not ok(x):
             problems.append(f"params.{key} must be a finite number, got {x!r}")
-        elif key == "eta" and x < 1:
-            problems.append(f"params.eta must be >= 1, got {x!r}")
-        elif key in ("beta_m", "beta_n") and not 0 < x <= 1:
-            problems.append(f"params.{key} must be in (0, 1], got {x!r}")
-        elif key == "scale" and not x > 0:
-            problems.append(f"params.scale must be > 0, got {x!r}")
+            continue
+        # The ranges HairParams and fit starts use (hairjax._params.VALUE_RANGES).
+        problems.extend(value_problems({key: x}, "params."))
     if problems:
         raise MeasurementFileError(source, problems)
     return result

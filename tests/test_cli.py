@@ -122,14 +122,16 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert cli.main(["fit", str(csv), "--out", str(tmp_path / "r.json"), "--init", "eta"]) == 2
     assert "key=value" in capsys.readouterr().err
     assert cli.main(["simulate", "--out", str(tmp_path / "s.csv"), "--beta-m", "1.5"]) == 2
-    assert "--beta-m must be in (0, 1]" in capsys.readouterr().err
+    assert "--beta-m must be finite and in (0, 1], got 1.5" in capsys.readouterr().err
     # a value the library would reject deep inside (a run-time error, exit 1) is caught here
     assert cli.main(["simulate", "--out", str(tmp_path / "s.csv"), "--alpha-deg", "nan"]) == 2
     assert "--alpha-deg must be finite" in capsys.readouterr().err
+    assert cli.main(["simulate", "--out", str(tmp_path / "s.csv"), "--eumelanin", "-1"]) == 2
+    assert "--eumelanin must be finite and in [0, inf), got -1.0" in capsys.readouterr().err
     broken = tmp_path / "broken.json"
     broken.write_text(json.dumps({"params": {"eta": 0.5}}))
     assert cli.main(["export", str(broken), "--to", "pbrt"]) == 2
-    assert "params.eta must be >= 1" in capsys.readouterr().err
+    assert "params.eta must be finite and in [1, inf), got 0.5" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists() and not (tmp_path / "s.csv").exists()
 
 

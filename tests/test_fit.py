@@ -205,6 +205,18 @@ def test_undetermined_parameter_is_reported():
     assert r.to_dict()["stderr"]["alpha_deg"] is None
 
 
+def test_start_on_the_edge_of_the_valid_range_is_accepted():
+    """init eta = 1 and sigma_a = 0 are valid HairParams, so valid starts (they were refused).
+
+    A single start there stays at the edge (the fit's map eta = 1 + e^z has no slope at
+    z -> -inf), but the default fit adds grid starts and meets the targets (same targets as
+    the other recovery tests: the simulated truth of ``_data``).
+    """
+    r = hairjax.fit(_data(14), {"eta": 1.0, "sigma_a": 0.0})
+    _assert_targets(r)
+    assert r.converged and r.trustworthy, r.warnings
+
+
 def test_fixed_parameters_stay_fixed():
     """free without alpha and scale: they keep their init values; their stderr is NaN (null in JSON)."""
     init = {"alpha_deg": 2.5, "scale": SCALE, "eta": 1.5}
@@ -280,8 +292,10 @@ def test_bad_values_and_options_are_errors_naming_them():
         hairjax.fit(d, free=("eta", "colour"))
     with pytest.raises(ValueError, match="parameter 'alpha' is fixed"):
         hairjax.fit(d, free=("eta", "sigma_a", "beta_m", "beta_n", "scale"))
-    with pytest.raises(ValueError, match="init eta must be > 1"):
+    with pytest.raises(ValueError, match=r"init eta must be finite and in \[1, inf\), got 0.9"):
         hairjax.fit(d, {"eta": 0.9})
+    with pytest.raises(ValueError, match=r"init beta_n must be finite and in \(0, 1\], got 0.0; init scale must be"):
+        hairjax.fit(d, {"beta_n": 0.0, "scale": -1.0})
     with pytest.raises(ValueError, match="init has unknown key"):
         hairjax.fit(d, {"ior": 1.5})
     with pytest.raises(ValueError, match="absorption='melanin' needs 3"):

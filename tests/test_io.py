@@ -142,7 +142,7 @@ def test_result_files_are_validated(tmp_path):
     io.write_result(p, bad)
     with pytest.raises(io.MeasurementFileError) as e:
         io.read_result(p)
-    assert "params.beta_m must be in (0, 1]" in str(e.value) and "params.scale is missing" in str(e.value)
+    assert "params.beta_m must be finite and in (0, 1], got 1.5" in str(e.value) and "params.scale is missing" in str(e.value)
     p.write_text("{not json")
     with pytest.raises(io.MeasurementFileError, match="line 1, column 2: not valid JSON"):
         io.read_result(p)
