@@ -12,6 +12,7 @@ from ._projection import bravais_index as bravais_index
 from ._params import HairParams as HairParams
 from ._bcsdf import bcsdf as bcsdf
 from ._bcsdf import bcsdf_far as bcsdf_far
+from ._bcsdf import bcsdf_value_and_grad as bcsdf_value_and_grad
 from ._select import select_model as select_model
 from ._chunked import chunked as chunked
 from ._chunked import chunked_value_and_grad as chunked_value_and_grad

@@ -88,6 +88,53 @@ def residual_from_factors(p_max: int, pf: PathFactors):
     return pf.one_minus_f * pf.f ** (p_max - 1) * pf.t**p_max * q
 
 
+class FactorPartials(NamedTuple):
+    """A lobe's attenuation and its partial derivatives in the four path factors.
+
+    F, 1 - F, T and 1 - T are treated as independent variables (they are computed
+    separately, each without cancellation); chain them with dF, d(1 - F) from the Fresnel
+    terms and dT = -T dx, d(1 - T) = T dx for x = sigma_a l.
+    """
+
+    value: jnp.ndarray
+    d_f: jnp.ndarray
+    d_one_minus_f: jnp.ndarray
+    d_t: jnp.ndarray
+    d_one_minus_t: jnp.ndarray
+
+
+def attenuation_partials(p: int, pf: PathFactors) -> FactorPartials:
+    """A_p (as :func:`attenuation_from_factors`) and its partials; A_p = G^2 F^(p-1) T^p, G = 1 - F."""
+    value = attenuation_from_factors(p, pf)
+    zero = jnp.zeros_like(value)
+    if p == 0:
+        return FactorPartials(value, jnp.ones_like(value), zero, zero, zero)
+    f, g, t = pf.f, pf.one_minus_f, pf.t
+    d_f = (p - 1) * jnp.square(g) * f ** (p - 2) * t**p if p >= 2 else zero
+    return FactorPartials(value, d_f, 2.0 * g * f ** (p - 1) * t**p, p * jnp.square(g) * f ** (p - 1) * t ** (p - 1), zero)
+
+
+def residual_partials(p_max: int, pf: PathFactors) -> FactorPartials:
+    """The residual lobe (as :func:`residual_from_factors`) and its partials.
+
+    R = G F^(P-1) T^P q, q = G / D, D = G + F (1 - T) (q = 1 where D = 0, as in the value), so
+    dq/dF = -q (1 - T) / D, dq/dG = (1 - q) / D, dq/d(1 - T) = -q F / D (all 0 where D = 0,
+    the derivative of the value's ``where``).
+    """
+    f, g, t, u = pf
+    denom = g + f * u
+    positive = denom > 0
+    inv_d = jnp.where(positive, 1.0 / jnp.where(positive, denom, 1.0), 0.0)
+    q = jnp.where(positive, g * inv_d, 1.0)
+    value = residual_from_factors(p_max, pf)
+    base = f ** (p_max - 1) * t**p_max  # R = G base q
+    d_f = -g * base * q * u * inv_d
+    if p_max >= 2:
+        d_f = d_f + (p_max - 1) * g * f ** (p_max - 2) * t**p_max * q
+    # d/dG (G q) = q + G (1 - q) / D = q (2 - q) where D > 0 (G / D = q), and 1 where D = 0.
+    return FactorPartials(value, d_f, base * q * (2.0 - q), p_max * g * f ** (p_max - 1) * t ** (p_max - 1) * q, -g * f * base * q * inv_d)
+
+
 def attenuation_kernel(p: int, h, sin_theta, cos_theta, eta, sigma_a):
     """A_p for a static path index p (unvalidated; channel axes already aligned)."""
     return attenuation_from_factors(p, path_factors(h, sin_theta, cos_theta, eta, sigma_a))
@@ -98,12 +145,20 @@ def residual_kernel(p_max: int, h, sin_theta, cos_theta, eta, sigma_a):
     return residual_from_factors(p_max, path_factors(h, sin_theta, cos_theta, eta, sigma_a))
 
 
+def refraction_angle(h, sin_theta, cos_theta, eta):
+    """gamma_t, the projected refraction angle of the ray at offset h (Snell with eta')."""
+    ray = project(h, sin_theta, cos_theta, eta)
+    return safe_atan2(ray.sin_gamma_t, ray.cos_gamma_t)
+
+
+def exit_azimuth_from_angles(p: int, gamma_i, gamma_t):
+    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (unwrapped)."""
+    return 2.0 * p * gamma_t - 2.0 * gamma_i + p * PI
+
+
 def exit_azimuth_kernel(p: int, h, sin_theta, cos_theta, eta):
     """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (unwrapped), gamma_i = asin h."""
-    ray = project(h, sin_theta, cos_theta, eta)
-    gamma_i = safe_asin(h)
-    gamma_t = safe_atan2(ray.sin_gamma_t, ray.cos_gamma_t)
-    return 2.0 * p * gamma_t - 2.0 * gamma_i + p * PI
+    return exit_azimuth_from_angles(p, safe_asin(h), refraction_angle(h, sin_theta, cos_theta, eta))
 
 
 def align_channels(sigma_a, *geometry):

@@ -50,18 +50,26 @@ def trimmed_logistic(x, s):
     return e * (inv_s / jnp.tanh((0.5 * PI) * inv_s)) / jnp.square(1.0 + e)
 
 
+def trimmed_logistic_log_partials(x, s):
+    """(d log D / dx, d log D / ds) of :func:`trimmed_logistic` (formulas in its docstring)."""
+    inv_s = 1.0 / s
+    # tanh(|x| / 2s) = (1 - e) / (1 + e), e = e^{-|x|/s} (the exponential the value also takes),
+    # with 1 - e from expm1 so that it keeps its relative precision as x -> 0.
+    a = jnp.abs(x) * inv_s
+    g = -jnp.expm1(-a) / (1.0 + jnp.exp(-a))
+    # (pi / s^2) / sinh(pi / s) = (2 pi / s^2) e^{-pi/s} / (1 - e^{-2 pi/s}): no overflow as s -> 0.
+    y = PI * inv_s
+    d_norm = inv_s * (-1.0 + 2.0 * y * jnp.exp(-y) / -jnp.expm1(-2.0 * y))
+    return -jnp.sign(x) * g * inv_s, g * jnp.abs(x) * inv_s * inv_s + d_norm
+
+
 @trimmed_logistic.defjvp
 def _trimmed_logistic_jvp(primals, tangents):
     x, s = primals
     dx, ds = tangents
     value = trimmed_logistic(x, s)
-    inv_s = 1.0 / s
-    g = jnp.tanh((0.5 * inv_s) * jnp.abs(x))
-    # (pi / s^2) / sinh(pi / s) = (2 pi / s^2) e^{-pi/s} / (1 - e^{-2 pi/s}): no overflow as s -> 0.
-    y = PI * inv_s
-    d_norm = inv_s * (-1.0 + 2.0 * y * jnp.exp(-y) / -jnp.expm1(-2.0 * y))
-    d_log = g * inv_s * (jnp.abs(x) * inv_s * ds - jnp.sign(x) * dx) + d_norm * ds
-    return value, value * d_log
+    d_x, d_s = trimmed_logistic_log_partials(x, s)
+    return value, value * (d_x * dx + d_s * ds)
 
 
 def wrapped_gaussian(x, s, *, terms: int = 2):

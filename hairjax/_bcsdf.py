@@ -15,18 +15,19 @@ One kernel (:func:`lobe_terms`) computes every per-sample quantity once; the dri
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._adjoint import value_and_param_vjp
 from ._attenuation import absorb, attenuation_from_factors, exit_azimuth_kernel, path_factors, path_geometry, residual_from_factors
 from ._azimuthal import DETECTORS, azimuthal_scale, np_near
-from ._longitudinal import BESSEL_MODES, gaussian_mp, lobe_variance_factor, longitudinal_variance, mp
+from ._longitudinal import BESSEL_MODES, TILT_MULTIPLE, gaussian_mp, lobe_variance_factor, longitudinal_variance, mp, tilted  # noqa: F401 (re-exported)
 from ._params import HairParams, params_rules
 from ._safe import PI, safe_atan2, safe_sqrt
 from ._validate import checked, direction_rule, h_rule
 
 LONGITUDINAL = BESSEL_MODES + ("gaussian",)
-TILT_MULTIPLE = (-2, 1, 4)  # theta_o rotation per lobe, in units of alpha (pbrt / Mitsuba)
 
 
 def _check_options(p_max, longitudinal, detector):
@@ -36,15 +37,6 @@ def _check_options(p_max, longitudinal, detector):
         raise ValueError(f"longitudinal must be one of {LONGITUDINAL}, got {longitudinal!r}")
     if detector not in DETECTORS:
         raise ValueError(f"detector must be one of {DETECTORS}, got {detector!r}")
-
-
-def tilted(p: int, sin_theta, cos_theta, alpha):
-    """sin and |cos| of theta + k_p alpha, k = (-2, 1, 4) for R, TT, TRT, 0 beyond (pbrt)."""
-    if p >= len(TILT_MULTIPLE):
-        return sin_theta, cos_theta
-    k = TILT_MULTIPLE[p]
-    sin_ka, cos_ka = jnp.sin(k * alpha), jnp.cos(k * alpha)
-    return sin_theta * cos_ka + cos_theta * sin_ka, jnp.abs(cos_theta * cos_ka - sin_theta * sin_ka)
 
 
 def longitudinal_lobes(params: HairParams, sin_theta_o, cos_theta_o, sin_theta_i, cos_theta_i, *, p_max, longitudinal, tilt=True):
@@ -140,7 +132,67 @@ def _prepare(params, wo, wi, h=None):
     return rules, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o
 
 
-def bcsdf(params: HairParams, wo, wi, h, *, p_max: int = 3, longitudinal: str = "exact", detector: str = "logistic", residual: bool = True):
+GRADIENTS = ("autodiff", "closed")
+
+
+def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual):
+    """The near-field kernel on angles (unvalidated): plain JAX, every autodiff mode."""
+    m = longitudinal_lobes(params, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal)
+    n = azimuthal_lobes(params, sin_o, cos_o, phi, h, p_max=p_max, detector=detector)
+    return lobe_sum(params, m, n, path_geometry(h, sin_o, cos_o, params.eta), residual)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
+def _near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
+    """:func:`_near_field` (exact lobe, logistic detector) whose reverse mode is the closed-form adjoint."""
+    return _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, "exact", "logistic", residual)
+
+
+def _near_field_closed_fwd(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
+    # symbolic_zeros: every differentiable argument arrives as CustomVJPPrimal(value, perturbed).
+    values = jax.tree.map(lambda x: x.value, (params, sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal)
+    geometry_perturbed = any(x.perturbed for x in jax.tree.leaves((sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal))
+    out = _near_field(*values, p_max, "exact", "logistic", residual)
+    # Whether the angles need cotangents, as a static shape (residuals must be arrays).
+    return out, (values, jnp.zeros((int(geometry_perturbed),)))
+
+
+def _near_field_closed_bwd(p_max, residual, res, g):
+    (params, *angles), need = res
+    _, d_params = value_and_param_vjp(params, *angles, g, p_max=p_max, residual=residual)
+    if need.shape[0] == 0:
+        return (d_params,) + (None,) * len(angles)
+    _, vjp = jax.vjp(lambda *a: _near_field(params, *a, p_max, "exact", "logistic", residual), *angles)
+    return (d_params, *vjp(g))
+
+
+def _is_primal(x):
+    return isinstance(x, jax.custom_derivatives.CustomVJPPrimal)
+
+
+_near_field_closed.defvjp(_near_field_closed_fwd, _near_field_closed_bwd, symbolic_zeros=True)
+
+
+def _check_closed(longitudinal, detector):
+    if (longitudinal, detector) != ("exact", "logistic"):
+        raise ValueError(
+            "the closed-form gradient is written for longitudinal='exact' and detector='logistic', "
+            f"got longitudinal={longitudinal!r}, detector={detector!r}; use gradient='autodiff'"
+        )
+
+
+def bcsdf(
+    params: HairParams,
+    wo,
+    wi,
+    h,
+    *,
+    p_max: int = 3,
+    longitudinal: str = "exact",
+    detector: str = "logistic",
+    residual: bool = True,
+    gradient: str = "autodiff",
+):
     """Near-field fiber BCSDF, cosine-weighted: the bracket S(wo, wi, h) above, shape (..., C).
 
     Args:
@@ -154,15 +206,51 @@ def bcsdf(params: HairParams, wo, wi, h, *, p_max: int = 3, longitudinal: str = 
         I0 approximations), or "gaussian" (Marschner 2003).
       detector: azimuthal distribution, "logistic" (Chiang / pbrt; default) or "gaussian".
       residual: include the residual lobe (p >= p_max).
+      gradient: how JAX differentiates it. "autodiff" (default): plain JAX, every mode
+        (``grad``, ``jvp``, ``jacfwd``, higher orders). "closed": reverse mode w.r.t. the
+        parameters through the closed-form adjoint (:mod:`hairjax._adjoint`), ~2.5x cheaper
+        than "autodiff" (docs/performance.md); derivatives w.r.t. wo, wi and h, if asked
+        for, still by autodiff; forward mode (``jvp``, ``jacfwd``) is not available. Only
+        with longitudinal="exact" and detector="logistic". Values are identical.
 
     Integrates to 1 over the sphere of wi when sigma_a = 0 (exact Bessel).
     """
     _check_options(p_max, longitudinal, detector)
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
     h = jnp.asarray(h)
-    m = longitudinal_lobes(params, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal)
-    n = azimuthal_lobes(params, sin_o, cos_o, phi, h, p_max=p_max, detector=detector)
-    return checked(lobe_sum(params, m, n, path_geometry(h, sin_o, cos_o, params.eta), residual), rules)
+    if gradient == "closed":
+        _check_closed(longitudinal, detector)
+        return checked(_near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual), rules)
+    return checked(_near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual), rules)
+
+
+def bcsdf_value_and_grad(params: HairParams, wo, wi, h, cotangent=None, *, p_max: int = 3, residual: bool = True):
+    """S = :func:`bcsdf` and the gradient of sum(cotangent * S) w.r.t. ``params``, in one pass.
+
+    The adjoint step of a renderer or fit that knows the cotangent of the BCSDF values
+    before it evaluates them (a weighted sum, radiative backpropagation): ~2x the cost of
+    :func:`bcsdf` alone, against ~3x for ``jax.value_and_grad`` with gradient="closed" and
+    ~6x with autodiff (docs/performance.md). Exact longitudinal lobe, logistic detector.
+
+    Args:
+      params, wo, wi, h, p_max, residual: as :func:`bcsdf`.
+      cotangent: broadcasts against S (..., C); None: all ones (the gradient of sum(S)).
+
+    Returns ``(S, grad)`` with ``grad`` a :class:`HairParams` shaped like ``params``.
+    """
+    _check_options(p_max, "exact", "logistic")
+    rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
+    h = jnp.asarray(h)
+    cotangent = jnp.ones((), jnp.result_type(sin_o, params.eta)) if cotangent is None else jnp.asarray(cotangent)
+    shape = jnp.broadcast_shapes(jnp.shape(sin_o), jnp.shape(h), jnp.shape(params.eta)) + jnp.shape(params.sigma_a)[-1:]
+    try:
+        jnp.broadcast_shapes(jnp.shape(cotangent), shape)
+    except ValueError:
+        raise ValueError(f"cotangent of shape {jnp.shape(cotangent)} does not broadcast against the values' shape {shape}") from None
+    value, grad = value_and_param_vjp(params, sin_o, cos_o, sin_i, cos_i, phi, h, cotangent, p_max=p_max, residual=residual)
+    return checked(value, rules), grad
 
 
 AZIMUTHAL_FAR = ("quadrature", "reference", "marschner", "marschner_cubic")

@@ -45,6 +45,29 @@ def lobe_variance_factor(p: int) -> float:
     return (1.0, 0.25)[p] if p < 2 else 4.0
 
 
+TILT_MULTIPLE = (-2, 1, 4)  # theta_o rotation per lobe, in units of alpha (pbrt / Mitsuba)
+
+
+def tilted_with_derivative(p: int, sin_theta, cos_theta, alpha):
+    """sin and |cos| of theta + k_p alpha (k = (-2, 1, 4) for R, TT, TRT), and their alpha-derivatives.
+
+    d sin / d alpha = k cos (signed), d |cos| / d alpha = -k sign(cos) sin. Lobes beyond TRT
+    are not tilted: (sin, cos, None, None).
+    """
+    if p >= len(TILT_MULTIPLE):
+        return sin_theta, cos_theta, None, None
+    k = TILT_MULTIPLE[p]
+    sin_ka, cos_ka = jnp.sin(k * alpha), jnp.cos(k * alpha)
+    sin_t = sin_theta * cos_ka + cos_theta * sin_ka
+    cos_t = cos_theta * cos_ka - sin_theta * sin_ka
+    return sin_t, jnp.abs(cos_t), k * cos_t, -k * jnp.sign(cos_t) * sin_t
+
+
+def tilted(p: int, sin_theta, cos_theta, alpha):
+    """sin and |cos| of theta + k_p alpha, k = (-2, 1, 4) for R, TT, TRT, 0 beyond (pbrt)."""
+    return tilted_with_derivative(p, sin_theta, cos_theta, alpha)[:2]
+
+
 def one_minus_cos_sum(sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o):
     """1 - cos(t_i + t_o) = 2 sin^2((t_i + t_o) / 2), without cancellation near 0."""
     c = cos_theta_i * cos_theta_o - sin_theta_i * sin_theta_o

@@ -5,6 +5,7 @@ high-accuracy reference quadrature, and from finite differences; the pbrt and Mi
 numbers are in tests/test_compat.py.
 """
 
+import functools
 import itertools
 
 import jax
@@ -338,3 +339,114 @@ def test_marschner_values_and_gradients_finite(azimuthal, dtype):
         g = jax.grad(f)(params)
         for name in FIELDS:
             assert np.all(np.isfinite(np.asarray(getattr(g, name)))), (name, eta)
+
+
+def _random_pairs(n, seed, dtype=np.float64):
+    rng = np.random.default_rng(seed)
+    wo = _direction(rng.uniform(-1.4, 1.4, n), rng.uniform(-np.pi, np.pi, n))
+    wi = _direction(rng.uniform(-1.4, 1.4, n), rng.uniform(-np.pi, np.pi, n))
+    return jnp.asarray(wo, dtype), jnp.asarray(wi, dtype), jnp.asarray(rng.uniform(-1, 1, n), dtype)
+
+
+CLOSED_PARAMS = (
+    hairjax.HairParams(1.55, jnp.array([0.06, 0.1, 0.2]), 0.3, 0.3, 0.035),  # blond, typical
+    hairjax.HairParams(1.3, jnp.array([2.0, 3.5, 5.0]), 0.08, 0.9, -0.05),  # dark, smooth, rough N
+    hairjax.HairParams(2.2, jnp.array([0.0, 0.5, 0.0]), 0.9, 0.05, 0.1),  # eta' > 2, no absorption
+)
+
+
+@pytest.mark.parametrize("p_max, residual", [(3, True), (1, True), (2, False), (4, True)])
+def test_closed_gradient_equals_autodiff(p_max, residual):
+    """gradient="closed" and bcsdf_value_and_grad against reverse-mode autodiff of the plain
+    kernel (gradient="autodiff", itself checked against finite differences above): the same
+    values (to rounding for the fused pass, which sums the terms in another order), and parameter gradients of a weighted sum equal to rounding, float64."""
+    wo, wi, h = _random_pairs(300, 7)
+    weight = jnp.asarray(np.random.default_rng(8).uniform(-1, 2, (300, 3)))
+
+    def loss(params, gradient):
+        return jnp.sum(weight * hairjax.bcsdf(params, wo, wi, h, p_max=p_max, residual=residual, gradient=gradient))
+
+    ref = jax.jit(jax.value_and_grad(functools.partial(loss, gradient="autodiff")))
+    closed = jax.jit(jax.value_and_grad(functools.partial(loss, gradient="closed")))
+    fused = jax.jit(lambda p: hairjax.bcsdf_value_and_grad(p, wo, wi, h, weight, p_max=p_max, residual=residual))
+    plain = jax.jit(lambda p: hairjax.bcsdf(p, wo, wi, h, p_max=p_max, residual=residual))
+    for params in CLOSED_PARAMS:
+        value_ref, grad_ref = ref(params)
+        value, grad = closed(params)
+        s, grad_fused = fused(params)
+        np.testing.assert_allclose(np.asarray(s), np.asarray(plain(params)), rtol=1e-13)  # other summation order; exp(log M) at log M ~ -60
+        np.testing.assert_allclose(float(value), float(value_ref), rtol=1e-13)
+        for name in FIELDS:
+            want = np.asarray(getattr(grad_ref, name))
+            scale = np.max(np.abs(want))
+            for got in (grad, grad_fused):
+                np.testing.assert_allclose(np.asarray(getattr(got, name)), want, rtol=1e-11, atol=1e-13 * scale, err_msg=name)
+
+
+def test_closed_gradient_batched_parameters_and_directions():
+    """Per-sample parameters (a fiber per pair, as in a fit over many fibers) get per-sample
+    gradients, and derivatives w.r.t. wo, wi and h under gradient="closed" equal autodiff's."""
+    wo, wi, h = _random_pairs(64, 3)
+    rng = np.random.default_rng(4)
+    params = hairjax.HairParams(jnp.asarray(rng.uniform(1.2, 2.0, 64)), jnp.asarray(rng.uniform(0, 3, (64, 3))),
+                                jnp.asarray(rng.uniform(0.05, 0.9, 64)), 0.4, jnp.asarray(rng.uniform(-0.1, 0.1, 64)))
+
+    def loss(p, wo, wi, h, gradient):
+        return jnp.sum(jnp.sin(hairjax.bcsdf(p, wo, wi, h, gradient=gradient)))
+
+    args = (params, wo, wi, h)
+    ref = jax.jit(jax.grad(functools.partial(loss, gradient="autodiff"), argnums=(0, 1, 2, 3)))(*args)
+    got = jax.jit(jax.grad(functools.partial(loss, gradient="closed"), argnums=(0, 1, 2, 3)))(*args)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
+    s, g = hairjax.bcsdf_value_and_grad(params, wo, wi, h)
+    g_ref = jax.grad(lambda p: jnp.sum(hairjax.bcsdf(p, wo, wi, h)))(params)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
+
+
+def test_closed_gradient_matches_finite_differences():
+    """The closed-form adjoint against central finite differences (independent of autodiff)."""
+    base = hairjax.HairParams(1.55, jnp.array([0.3, 0.9]), 0.35, 0.4, 0.05)
+    wo = jnp.asarray(_direction(0.3, 0.2))
+    wi = jnp.asarray(_direction([-0.25, 0.1], [2.5, -1.0]))
+    f, args = _params_fn(jax.jit(lambda p: hairjax.bcsdf(p, wo, wi, 0.3, gradient="closed")), base)
+    check_grads(f, args, order=1, modes=("rev",), atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_closed_gradient_finite_on_edges(dtype):
+    """gradient="closed" and bcsdf_value_and_grad give finite gradients of the input dtype on
+    the edges of the valid domain (beta = 0.01 and 1, h = +-1, grazing and axial directions,
+    sigma_a = 0, eta = 1). Agreement with autodiff is tested on generic inputs above: at the
+    corner eta = 1 with a direction along the axis d/d eta ~ 1 / cos^2 theta ~ 1e18, where
+    forward- and reverse-mode autodiff themselves differ by 15 % (the closed form takes the
+    forward-mode value)."""
+    dt = jnp.dtype(dtype)
+    thetas = (0.0, np.pi / 2, -np.pi / 2 + 1e-7, 1.2)
+    wo = _direction(np.array(thetas)[:, None], np.array([0.0, 2.0])[None, :]).reshape(-1, 3)
+    wi = _direction(np.array(thetas)[None, :], np.array([np.pi, -0.5])[:, None]).reshape(-1, 3)
+    wo, wi = jnp.asarray(np.repeat(wo, 8, 0), dt), jnp.asarray(np.tile(wi, (8, 1)), dt)
+    closed = jax.jit(jax.grad(lambda p, h: jnp.sum(hairjax.bcsdf(p, wo, wi, h, gradient="closed"))))
+    fused = jax.jit(lambda p, h: hairjax.bcsdf_value_and_grad(p, wo, wi, h)[1])
+    for h in (-1.0, 1.0, 0.0):
+        for beta_m, beta_n, sigma, eta in itertools.product(EDGE_BETA, EDGE_BETA, (0.0, 5.0), (1.0, 1.55)):
+            base = hairjax.HairParams(jnp.asarray(eta, dt), jnp.asarray([sigma], dt), jnp.asarray(beta_m, dt),
+                                      jnp.asarray(beta_n, dt), jnp.asarray(0.05, dt))
+            for g in (closed(base, jnp.asarray(h, dt)), fused(base, jnp.asarray(h, dt))):
+                for name in FIELDS:
+                    assert getattr(g, name).dtype == dt, name
+                    assert np.all(np.isfinite(np.asarray(getattr(g, name)))), (name, h, beta_m, beta_n, sigma, eta)
+
+
+def test_closed_gradient_bad_options():
+    wo, wi = jnp.asarray(_direction(0.3, 0.0)), jnp.asarray(_direction(-0.3, 2.0))
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        hairjax.bcsdf(hairjax.HairParams(), wo, wi, 0.0, gradient="adjoint")
+    with pytest.raises(ValueError, match="longitudinal='exact' and detector='logistic'"):
+        hairjax.bcsdf(hairjax.HairParams(), wo, wi, 0.0, longitudinal="pbrt", gradient="closed")
+    with pytest.raises(ValueError, match="cotangent of shape"):
+        hairjax.bcsdf_value_and_grad(hairjax.HairParams(), wo, wi, 0.0, jnp.ones(4))
+    with pytest.raises(Exception, match=r"params\.beta_m"):
+        hairjax.bcsdf_value_and_grad(hairjax.HairParams(beta_m=0.0), wo, wi, 0.0)

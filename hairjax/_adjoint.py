@@ -1,0 +1,131 @@
+"""The parameter adjoint of the near-field BCSDF in closed form (docs/performance.md).
+
+For a cotangent g (..., C) on S = :func:`hairjax.bcsdf` (exact longitudinal lobe, logistic
+detector), :func:`value_and_param_vjp` returns S and the gradient of sum(g S) with respect
+to every :class:`HairParams` field in one pass. Written out with the chain rule on the
+factorisation of section 4 of PHYSICS.md,
+
+    S_c = sum_p W_p A_p(F, 1 - F, T_c, 1 - T_c),   W_p = M_p(v_p, theta_o^(p)) N_p(phi - Phi_p, s),
+    T_c = exp(-sigma_c l),
+
+each parameter enters through few per-sample quantities: beta_m through v (every M_p),
+alpha through the tilted theta_o^(p) (M_0..M_2), beta_n through s (every N_p), sigma_c
+through T_c, and eta through F, 1 - F, l and gamma_t (Phi_p = 2 p gamma_t - 2 gamma_i + p pi).
+The eta-derivatives of those four come from one forward-mode pass through Snell's law and
+Fresnel (``jax.jvp``); every other partial is a closed form from the kernel that owns it
+(:func:`hairjax._longitudinal._log_mp_exact_parts`, :func:`hairjax._azimuthal.trimmed_logistic_log_partials`,
+:func:`hairjax._attenuation.attenuation_partials`). The value terms are those kernels' own.
+
+Why: reverse-mode autodiff of the kernel makes XLA on CPU write ~130 per-sample arrays
+(every multiply-used intermediate of the backward pass); this form writes ~50 and is
+2.5-3x faster (docs/performance.md). It is checked against autodiff of the plain kernel in
+tests/test_bcsdf.py.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from ._attenuation import absorb, attenuation_partials, exit_azimuth_from_angles, path_geometry, refraction_angle, residual_partials
+from ._azimuthal import azimuthal_scale, trimmed_logistic, trimmed_logistic_log_partials
+from ._longitudinal import _log_mp_exact_parts, lobe_variance_factor, longitudinal_variance, tilted_with_derivative
+from ._params import HairParams
+from ._safe import PI, safe_asin, wrap_angle
+
+
+def _with_derivative(fn, x):
+    """(fn(x), fn'(x)) for an elementwise fn, by one forward-mode pass."""
+    return jax.jvp(fn, (x,), (jnp.ones_like(x),))
+
+
+def _sum_to(x, shape):
+    """Sum ``x`` over the axes that broadcasting added to an argument of ``shape`` (its cotangent)."""
+    lead = x.ndim - len(shape)
+    x = jnp.sum(x, axis=tuple(range(lead))) if lead > 0 else x
+    axes = tuple(i for i, n in enumerate(shape) if n == 1 and x.shape[i] != 1)
+    return jnp.sum(x, axis=axes, keepdims=True) if axes else x
+
+
+def _channel_sum(x):
+    """Sum over the (short, static) channel axis written out: elementwise, so XLA fuses it."""
+    return sum(x[..., c] for c in range(x.shape[-1]))
+
+
+def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, g, *, p_max: int, residual: bool):
+    """S (..., C) and d/dparams sum(g S) as a :class:`HairParams`, for unvalidated angles.
+
+    Inputs as the near-field kernel of :func:`hairjax.bcsdf` takes them (sines and cosines of
+    both inclinations, phi = phi_i - phi_o, the offset h) and a cotangent g that broadcasts
+    against S. Exact longitudinal lobe, logistic detector.
+    """
+    eta, sigma_a, alpha = params.eta, params.sigma_a, params.alpha
+
+    # eta: F, 1 - F, the chord length l and gamma_t, with their derivatives (one forward pass).
+    def geometry(e):
+        return path_geometry(h, sin_o, cos_o, e), refraction_angle(h, sin_o, cos_o, e)
+
+    (geo, gamma_t), (d_geo, d_gamma_t) = _with_derivative(geometry, eta)
+
+    # Longitudinal lobes M_p, their beta_m- and alpha-derivatives (d log M from the kernel's parts).
+    v0, d_v0 = _with_derivative(longitudinal_variance, params.beta_m)
+    m, dm_beta_m, dm_alpha = [], [], []
+    for p in range(p_max + 1):
+        factor = lobe_variance_factor(p)
+        v = v0 * factor
+        if p < p_max:
+            sin_t, cos_t, d_sin_t, d_cos_t = tilted_with_derivative(p, sin_o, cos_o, alpha)
+        else:  # the residual lobe is not tilted
+            sin_t, cos_t, d_sin_t, d_cos_t = sin_o, cos_o, None, None
+        log_m, d_v, d_cos = _log_mp_exact_parts(v, sin_i, cos_i, sin_t, cos_t)
+        m_p = jnp.exp(log_m)
+        m.append(m_p)
+        dm_beta_m.append(m_p * d_v * (factor * d_v0))
+        # d log M = d_cos (cos_i dcos_t) - (sin_i dsin_t) / v (the JVP of log_mp_exact).
+        dm_alpha.append(None if d_sin_t is None else m_p * (d_cos * cos_i * d_cos_t - sin_i * d_sin_t / v))
+
+    # Azimuthal lobes N_p, their s-derivatives and their derivatives in the argument.
+    s, d_s = _with_derivative(azimuthal_scale, params.beta_n)
+    gamma_i = safe_asin(h)
+    n, dn_s, dn_x = [], [], []
+    for p in range(p_max):
+        x = wrap_angle(phi - exit_azimuth_from_angles(p, gamma_i, gamma_t))
+        n_p = trimmed_logistic(x, s)
+        d_log_x, d_log_s = trimmed_logistic_log_partials(x, s)
+        n.append(n_p)
+        dn_s.append(n_p * d_log_s * d_s)
+        dn_x.append(n_p * d_log_x)
+
+    # Channel stage: S = sum_p W_p A_p, and dS / d(F, 1 - F, x = sigma_a l).
+    pf = absorb(geo, sigma_a, channel_axis=True)
+    lobes = [(m[p] * n[p], attenuation_partials(p, pf)) for p in range(p_max)]
+    if residual:
+        lobes.append((m[p_max] * (1.0 / (2.0 * PI)), residual_partials(p_max, pf)))
+    ex = lambda a: a[..., None]  # noqa: E731 - per-sample value onto the channel axis
+    value = sum(ex(w) * a.value for w, a in lobes)
+    ds_f = sum(ex(w) * a.d_f for w, a in lobes)
+    ds_one_minus_f = sum(ex(w) * a.d_one_minus_f for w, a in lobes)
+    ds_x = pf.t * sum(ex(w) * (a.d_one_minus_t - a.d_t) for w, a in lobes)  # dT/dx = -T, d(1-T)/dx = T
+
+    # Contract with g over the channels, then chain each per-sample partial to its parameter.
+    g = jnp.broadcast_to(g, value.shape)
+    g_w = [_channel_sum(g * a.value) for _, a in lobes]
+    c_eta = _channel_sum(g * ds_f) * d_geo.f + _channel_sum(g * ds_one_minus_f) * d_geo.one_minus_f
+    c_eta = c_eta + _channel_sum(g * sigma_a * ds_x) * d_geo.length
+    for p in range(1, p_max):  # dPhi_p / d eta = 2 p d gamma_t; N_p depends on phi - Phi_p
+        c_eta = c_eta - g_w[p] * m[p] * dn_x[p] * (2.0 * p) * d_gamma_t
+    weight_n = n + [1.0 / (2.0 * PI)]  # dW/dM: N_p, or 1 / (2 pi) for the residual
+    c_beta_m = sum(g_w[p] * weight_n[p] * dm_beta_m[p] for p in range(len(lobes)))
+    c_alpha = sum(g_w[p] * n[p] * dm_alpha[p] for p in range(p_max) if dm_alpha[p] is not None)
+    c_beta_n = sum(g_w[p] * m[p] * dn_s[p] for p in range(p_max))
+    c_sigma = g * ex(geo.length) * ds_x
+
+    scalars = (params.eta, params.beta_m, params.beta_n, params.alpha)
+    contributions = [jnp.broadcast_to(c, c_eta.shape) for c in (c_eta, c_beta_m, c_beta_n, c_alpha)]
+    if all(jnp.ndim(x) == 0 for x in scalars):
+        # One reduction for the four scalar parameters: separate ones let XLA recompute the
+        # shared per-sample terms once per parameter (docs/performance.md).
+        total = jnp.sum(jnp.stack(contributions, -1).reshape(-1, 4), axis=0)
+        grads = [total[k].astype(jnp.result_type(x)) for k, x in enumerate(scalars)]
+    else:
+        grads = [_sum_to(c, jnp.shape(x)) for c, x in zip(contributions, scalars)]
+    g_sigma = _sum_to(c_sigma, jnp.shape(sigma_a))
+    return value, HairParams(grads[0], g_sigma, grads[1], grads[2], grads[3])
