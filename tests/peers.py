@@ -123,6 +123,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -167,6 +169,38 @@ def _variant(name):
             mi.set_variant(old)
 
 
+# A hair eval in a child process: an LLVM that Dr.Jit loads but cannot compile with (e.g.
+# Debian's libLLVM 15: "LLVM ERROR: Cannot select ... fmaximum") aborts the process, which
+# no try/except in this one could catch.
+_LLVM_SMOKE = """
+import numpy as np, drjit as dr, mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+rng = np.random.default_rng(0)  # array inputs: Dr.Jit folds literal constants away
+wi = rng.normal(size=(3, 16)).astype(np.float32)
+wi /= np.linalg.norm(wi, axis=0)
+wi[2] = np.abs(wi[2])
+wo = rng.normal(size=(3, 16)).astype(np.float32)
+wo /= np.linalg.norm(wo, axis=0)
+si = dr.zeros(mi.SurfaceInteraction3f, 16)
+si.wi = mi.Vector3f(*wi)
+value = mi.load_dict({"type": "hair"}).eval(mi.BSDFContext(), si, mi.Vector3f(*wo))
+dr.eval(value)
+assert np.all(np.isfinite(np.asarray(value)))
+"""
+
+
+def _llvm_smoke_test():
+    """Raise if the llvm variant cannot evaluate the hair BSDF (checked in a child process)."""
+    try:
+        run = subprocess.run([sys.executable, "-c", _LLVM_SMOKE], capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        raise RuntimeError("a 16-pair llvm_ad_rgb hair eval did not finish in 300 s") from None
+    if run.returncode != 0:
+        lines = [ln for ln in (run.stderr + run.stdout).splitlines() if ln.strip() and not ln.lstrip().startswith("0x")]
+        raise RuntimeError(f"a 16-pair llvm_ad_rgb hair eval failed (exit {run.returncode}: {lines[0] if lines else 'no output'}); "
+                           "this Dr.Jit needs a newer libLLVM (19 works)")
+
+
 @functools.lru_cache(maxsize=None)
 def _probe():
     """Return (available variants, reason string)."""
@@ -182,6 +216,8 @@ def _probe():
                 raise RuntimeError("variant not compiled into this wheel")
             with _variant(v):
                 mi.load_dict({"type": "hair"})
+            if v.startswith("llvm"):
+                _llvm_smoke_test()
             have.append(v)
         except Exception as exc:
             missing.append(f"{v}: {exc}")
