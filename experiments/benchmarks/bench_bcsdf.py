@@ -16,6 +16,8 @@ Rows (ns per evaluation = time / N; one evaluation = one direction pair, all 3 R
   Bessel approximation, the like-for-like row) and the default "exact";
   the default bcsdf through hairjax.chunked (--chunk pairs per compiled call; its gradient through
   hairjax.chunked_value_and_grad, --grad-chunk pairs), the way to run large batches (docs/performance.md);
+  the gradient with gradient="closed" (the closed-form parameter adjoint), in one call and
+  chunked, and bcsdf_value_and_grad (value and gradient of sum(S) in one pass), chunked;
   hairjax bcsdf_far (default: 64-node quadrature over h), forward and gradient, in chunks, on the
   first --far-n pairs;
   Mitsuba llvm_ad_rgb eval (kernel only, data already on the Dr.Jit side) and its AD gradient;
@@ -30,7 +32,7 @@ import time
 
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("--n", type=int, default=1_000_000, help="direction pairs (default 1e6)")
-ap.add_argument("--reps", type=int, default=5, help="timed repetitions; the median is reported")
+ap.add_argument("--reps", type=int, default=5, help="timed repetitions; the fastest is reported (noise on a shared machine only adds time)")
 ap.add_argument("--dtypes", default="float32,float64")
 ap.add_argument("--far-n", type=int, default=125_000,
                 help="pairs for bcsdf_far (default 1.25e5: 64 nodes each make it ~60x the near-field work; "
@@ -104,14 +106,14 @@ def hair_params(dtype):
     )
 
 
-def median_time(fn, reps):
+def best_time(fn, reps):
     fn()  # warm-up
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return float(np.min(ts))
 
 
 def compiled(fn, *example):
@@ -122,6 +124,24 @@ def compiled(fn, *example):
 
 def _sum_loss(prm, a, b, c):
     return hairjax.bcsdf(prm, a, b, c).sum()
+
+
+def _sum_loss_closed(prm, a, b, c):
+    return hairjax.bcsdf(prm, a, b, c, gradient="closed").sum()
+
+
+_fused = jax.jit(hairjax.bcsdf_value_and_grad)
+
+
+def chunked_fused(params, wo, wi, h, chunk):
+    """bcsdf_value_and_grad (cotangent ones) over chunks: values concatenated, gradients summed."""
+    wo, wi, h = (np.asarray(x) for x in (wo, wi, h))  # host views: slicing is free
+    values, grad = [], None
+    for i in range(0, wo.shape[0], chunk):
+        s, g = _fused(params, wo[i:i + chunk], wi[i:i + chunk], h[i:i + chunk])
+        values.append(s)
+        grad = g if grad is None else jax.tree.map(jnp.add, grad, g)
+    return jnp.concatenate(values), grad
 
 
 def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
@@ -135,8 +155,8 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
         loss = lambda prm, a, b: compat.mitsuba_eval(prm, a, b, bessel="mitsuba").sum()  # noqa: E731
         f, tc_f = compiled(fwd, params, wim, wom)
         g, tc_g = compiled(jax.grad(loss), params, wim, wom)
-        t_f = median_time(lambda: f(params, wim, wom).block_until_ready(), reps)
-        t_g = median_time(lambda: jax.block_until_ready(g(params, wim, wom)), reps)
+        t_f = best_time(lambda: f(params, wim, wom).block_until_ready(), reps)
+        t_g = best_time(lambda: jax.block_until_ready(g(params, wim, wom)), reps)
         rows.append(("hairjax compat.mitsuba_eval[mitsuba] forward", dtype, t_f / n * 1e9, tc_f))
         rows.append(("hairjax compat.mitsuba_eval[mitsuba] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
         out["compat.mitsuba_eval"] = (t_f / n, t_g / n)
@@ -146,12 +166,17 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
         loss = lambda prm, a, b, c, L=longitudinal: hairjax.bcsdf(prm, a, b, c, longitudinal=L).sum()  # noqa: E731
         f, tc_f = compiled(fwd, params, wo_j, wi_j, h_j)
         g, tc_g = compiled(jax.grad(loss), params, wo_j, wi_j, h_j)
-        t_f = median_time(lambda: f(params, wo_j, wi_j, h_j).block_until_ready(), reps)
-        t_g = median_time(lambda: jax.block_until_ready(g(params, wo_j, wi_j, h_j)), reps)
+        t_f = best_time(lambda: f(params, wo_j, wi_j, h_j).block_until_ready(), reps)
+        t_g = best_time(lambda: jax.block_until_ready(g(params, wo_j, wi_j, h_j)), reps)
         key = f"bcsdf[{longitudinal}]"
         rows.append((f"hairjax {key} forward", dtype, t_f / n * 1e9, tc_f))
         rows.append((f"hairjax {key} grad(5 params)", dtype, t_g / n * 1e9, tc_g))
         out[key] = (t_f / n, t_g / n)
+        if longitudinal == "exact":
+            g, tc_g = compiled(jax.grad(_sum_loss_closed), params, wo_j, wi_j, h_j)
+            t_g = best_time(lambda: jax.block_until_ready(g(params, wo_j, wi_j, h_j)), reps)
+            rows.append(("hairjax bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g))
+            out["bcsdf[exact] closed"] = (t_f / n, t_g / n)
         if longitudinal == "mitsuba":
             out["values"] = np.asarray(f(params, wo_j, wi_j, h_j), np.float64)
             out["grad"] = g(params, wo_j, wi_j, h_j)
@@ -166,12 +191,29 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     t0 = time.perf_counter()
     jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk))
     tc_g = time.perf_counter() - t0
-    t_f = median_time(lambda: run_c(params, wo_j, wi_j, h_j).block_until_ready(), reps)
-    t_g = median_time(lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)), reps)
+    t_f = best_time(lambda: run_c(params, wo_j, wi_j, h_j).block_until_ready(), reps)
+    t_g = best_time(lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)), reps)
     key = "chunked"
     rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward", dtype, t_f / n * 1e9, tc_f))
     rows.append((f"hairjax chunked[{args.grad_chunk or 'default'}] bcsdf[exact] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
     out[key] = (t_f / n, t_g / n)
+    t_fwd = t_f
+    # The library's gradient chunk (2^16 float32) also suits the closed-form adjoint: at 2^18 it
+    # measured 1.7x slower per pair (docs/performance.md).
+    grad_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_CHUNK, (wo_j,))
+    vg = lambda: hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j, chunk=grad_chunk)  # noqa: E731
+    t0 = time.perf_counter()
+    jax.block_until_ready(vg())
+    tc_g = time.perf_counter() - t0
+    t_g = best_time(lambda: jax.block_until_ready(vg()), reps)
+    rows.append((f"hairjax chunked[{grad_chunk}] bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g))
+    out["chunked closed"] = (t_fwd / n, t_g / n)
+    t0 = time.perf_counter()
+    jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, grad_chunk))
+    tc_g = time.perf_counter() - t0
+    t_g = best_time(lambda: jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, grad_chunk)), reps)
+    rows.append((f"hairjax chunked[{grad_chunk}] bcsdf_value_and_grad (5 params)", dtype, t_g / n * 1e9, tc_g))
+    out["chunked fused"] = (t_fwd / n, t_g / n)
     if not args.no_far:
         m = args.far_chunk
         chunks = max(1, min(n, args.far_n) // m)
@@ -189,7 +231,7 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
             jax.block_until_ready([g(params, a, b) for a, b in parts])
 
         nn = chunks * m
-        t_f, t_g = median_time(run_f, reps), median_time(run_g, reps)
+        t_f, t_g = best_time(run_f, reps), best_time(run_g, reps)
         rows.append(("hairjax bcsdf_far[quadrature 64] forward", dtype, t_f / nn * 1e9, tc_f))
         rows.append(("hairjax bcsdf_far[quadrature 64] grad(5 params)", dtype, t_g / nn * 1e9, tc_g))
         out["far"] = (t_f / nn, t_g / nn)
@@ -215,7 +257,7 @@ def bench_mitsuba(wi_m, wo_m, n, reps, rows):
         t0 = time.perf_counter()
         values = np.asarray(run_f(), np.float64).reshape(3, -1).T
         tc_f = time.perf_counter() - t0
-        t_f = median_time(run_f, reps)
+        t_f = best_time(run_f, reps)
         params = mi.traverse(bsdf)
 
         def run_g():
@@ -234,7 +276,7 @@ def bench_mitsuba(wi_m, wo_m, n, reps, rows):
         t0 = time.perf_counter()
         run_g()
         tc_g = time.perf_counter() - t0
-        t_g = median_time(run_g, reps)
+        t_g = best_time(run_g, reps)
     rows.append(("Mitsuba 3 llvm_ad_rgb eval", "float32", t_f / n * 1e9, tc_f))
     rows.append(("Mitsuba 3 llvm_ad_rgb grad(5 params)", "float32", t_g / n * 1e9, tc_g))
     return t_f / n, t_g / n, values
@@ -243,8 +285,8 @@ def bench_mitsuba(wi_m, wo_m, n, reps, rows):
 def bench_numpy(wi_m, wo_m, n, reps, rows, dtype):
     w_i, w_o = wi_m.astype(dtype), wo_m.astype(dtype)
     kw = dict(PARAMS, bessel="mitsuba")
-    t_f = median_time(lambda: numpy_baseline.hair_eval(w_i, w_o, **kw), max(1, reps // 2))
-    t_g = median_time(lambda: numpy_baseline.hair_eval_grad_fd(w_i, w_o, **kw), 1)
+    t_f = best_time(lambda: numpy_baseline.hair_eval(w_i, w_o, **kw), max(1, reps // 2))
+    t_g = best_time(lambda: numpy_baseline.hair_eval_grad_fd(w_i, w_o, **kw), 1)
     rows.append(("NumPy baseline forward", dtype, t_f / n * 1e9, 0.0))
     rows.append(("NumPy baseline grad (forward differences, 8 evals)", dtype, t_g / n * 1e9, 0.0))
     return t_f / n, t_g / n, numpy_baseline.hair_eval(w_i, w_o, **kw)
@@ -260,7 +302,7 @@ def rel_diff(a, b):
 def main():
     n, reps = args.n, args.reps
     print(f"hairjax {hairjax.__version__}, jax {jax.__version__}, {os.cpu_count()} CPU cores, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, N = {n}, reps = {reps} (median)")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, N = {n}, reps = {reps} (fastest)")
     print(f"parameters: {PARAMS}; Mitsuba available: {HAVE_MITSUBA}")
     wi_m, wo_m = mitsuba_pairs(n)
     wo, wi, h = to_hairjax(wi_m, wo_m)
@@ -279,11 +321,12 @@ def main():
 
     print("\nratios (same process, same pairs)")
     for dt, r in hj.items():
-        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "chunked", "far"):
+        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "bcsdf[exact] closed", "chunked", "chunked closed",
+                    "chunked fused", "far"):
             if key not in r:
                 continue
             tf, tg = r[key]
-            line = f"  {dt} {key:<20} grad/forward = {tg / tf:5.2f}"
+            line = f"  {dt} {key:<22} grad/forward = {tg / tf:5.2f}"
             if mit:
                 line += f" | forward / Mitsuba = {tf / mit[0]:6.2f} (target <= 2) | grad / Mitsuba grad = {tg / mit[1]:6.3f} (target <= 0.4)"
             if dt in npy:

@@ -74,8 +74,10 @@ def main():
     # XLA on CPU writes every expensive op with several uses (and every per-sample value the
     # channel loop reads) to memory: count the N-element arrays of the optimised programs.
     grad = jax.grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum())
+    closed = jax.grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c, gradient="closed").sum())
     print("N-element arrays in XLA's optimised program (bcsdf, float32, docs/performance.md):")
-    for name, fn in (("forward", hairjax.bcsdf), ("gradient w.r.t. all parameters", grad)):
+    for name, fn in (("forward", hairjax.bcsdf), ("gradient w.r.t. all parameters", grad),
+                     ("  the same, gradient='closed'", closed), ("  bcsdf_value_and_grad", hairjax.bcsdf_value_and_grad)):
         print(f"  {name:32s} {materialised_arrays(fn, p3, wo, wi, h):5d}")
 
 
