@@ -102,7 +102,7 @@ def test_sources_and_formats():
     assert "ShaderNodeBsdfHairPrincipled" in export.export(RESULT, "blender")
     with pytest.raises(ValueError, match="to must be one of"):
         export.export(RESULT, "arnold")
-    with pytest.raises(hairjax.io.MeasurementFileError, match="params.beta_n must be in"):
+    with pytest.raises(hairjax.io.MeasurementFileError, match=r"params\.beta_n must be finite and in \(0, 1\], got 0"):
         export.to_pbrt({"params": dict(RESULT["params"], beta_n=0.0)})
     with pytest.raises(ValueError, match="4 channels"):
         export.to_blender({"params": dict(RESULT["params"], sigma_a=[1.0, 0.7, 0.5, 0.4])})
