@@ -18,7 +18,7 @@ Fresnel (``jax.jvp``); every other partial is a closed form from the kernel that
 
 Why: reverse-mode autodiff of the kernel makes XLA on CPU write ~130 per-sample arrays
 (every multiply-used intermediate of the backward pass); this form writes ~50 and is
-2.5-3x faster (docs/performance.md). It is checked against autodiff of the plain kernel in
+1.6-2.3x faster (docs/performance.md). It is checked against autodiff of the plain kernel in
 tests/test_bcsdf.py.
 """
 

@@ -208,7 +208,7 @@ def bcsdf(
       residual: include the residual lobe (p >= p_max).
       gradient: how JAX differentiates it. "autodiff" (default): plain JAX, every mode
         (``grad``, ``jvp``, ``jacfwd``, higher orders). "closed": reverse mode w.r.t. the
-        parameters through the closed-form adjoint (:mod:`hairjax._adjoint`), ~2.5x cheaper
+        parameters through the closed-form adjoint (:mod:`hairjax._adjoint`), 1.6-2.3x cheaper
         than "autodiff" (docs/performance.md); derivatives w.r.t. wo, wi and h, if asked
         for, still by autodiff; forward mode (``jvp``, ``jacfwd``) is not available. Only
         with longitudinal="exact" and detector="logistic". Values are identical.
@@ -230,9 +230,10 @@ def bcsdf_value_and_grad(params: HairParams, wo, wi, h, cotangent=None, *, p_max
     """S = :func:`bcsdf` and the gradient of sum(cotangent * S) w.r.t. ``params``, in one pass.
 
     The adjoint step of a renderer or fit that knows the cotangent of the BCSDF values
-    before it evaluates them (a weighted sum, radiative backpropagation): ~2x the cost of
-    :func:`bcsdf` alone, against ~3x for ``jax.value_and_grad`` with gradient="closed" and
-    ~6x with autodiff (docs/performance.md). Exact longitudinal lobe, logistic detector.
+    before it evaluates them (a weighted sum, radiative backpropagation), without a
+    custom_vjp round trip: 2.4-3x the cost of :func:`bcsdf` alone, within a few percent of
+    ``jax.value_and_grad`` with gradient="closed", against ~6x with autodiff
+    (docs/performance.md). Exact longitudinal lobe, logistic detector.
 
     Args:
       params, wo, wi, h, p_max, residual: as :func:`bcsdf`.

@@ -16,6 +16,7 @@ from jax.scipy.special import i0e
 
 import hairjax
 from hairjax import _bcsdf as B
+from hairjax._attenuation import PathGeometry
 from hairjax._safe import atan2
 
 N = 1_000_000
@@ -43,12 +44,25 @@ def unit(rng):
     return jnp.asarray(v / np.linalg.norm(v, axis=1, keepdims=True), jnp.float32)
 
 
-def kernel_unchecked(p, wo, wi, h):
+def kernel_unchecked(p, wo, wi, h, drop=()):
+    """The near-field kernel without validation; ``drop`` replaces parts by cheap stand-ins
+    ("M": every M_p = cos theta_i, "N": every N_p = cos phi, "geometry": F, 1 - F and l from
+    h alone) to see what each part costs (an ablation, not a model)."""
     so, co, po = B.direction_angles(wo)
     si, ci, pi_ = B.direction_angles(wi)
-    m = B.longitudinal_lobes(p, so, co, si, ci, p_max=3, longitudinal="exact")
-    n = B.azimuthal_lobes(p, so, co, pi_ - po, h, p_max=3, detector="logistic")
-    return B.lobe_sum(p, m, n, B.path_geometry(h, so, co, p.eta), True)
+    if "M" in drop:
+        m = [ci] * 4
+    else:
+        m = B.longitudinal_lobes(p, so, co, si, ci, p_max=3, longitudinal="exact")
+    if "N" in drop:
+        n = [jnp.cos(pi_ - po)] * 3
+    else:
+        n = B.azimuthal_lobes(p, so, co, pi_ - po, h, p_max=3, detector="logistic")
+    if "geometry" in drop:
+        geometry = PathGeometry(0.04 + 0.1 * h * h, 0.96 - 0.1 * h * h, 2.0 - h * h)
+    else:
+        geometry = B.path_geometry(h, so, co, p.eta)
+    return B.lobe_sum(p, m, n, geometry, True)
 
 
 def main():
@@ -71,6 +85,20 @@ def main():
     print(f"  bcsdf, 3 channels (validated)     {timed(hairjax.bcsdf, p3, wo, wi, h):7.1f}")
     print(f"  kernel, 3 channels (unvalidated)  {timed(kernel_unchecked, p3, wo, wi, h):7.1f}")
     print(f"  kernel, 1 channel (unvalidated)   {timed(kernel_unchecked, p1, wo, wi, h):7.1f}")
+    # Ablation in cache (2^16 pairs, 16 calls): what each part of the kernel costs.
+    m = 1 << 16
+    parts = [(wo[i:i + m], wi[i:i + m], h[i:i + m]) for i in range(0, N - m + 1, m)]
+    print(f"ablation, ns per evaluation in calls of {m} pairs (float32, 3 channels, unvalidated):")
+    for drop in ((), ("M",), ("N",), ("geometry",), ("M", "N", "geometry")):
+        f = jax.jit(lambda p, a, b, c, drop=drop: kernel_unchecked(p, a, b, c, drop))
+        jax.block_until_ready(f(p3, *parts[0]))
+        best = np.inf
+        for _ in range(5):
+            t = time.perf_counter()
+            jax.block_until_ready([f(p3, *q) for q in parts])
+            best = min(best, time.perf_counter() - t)
+        name = "full kernel" if not drop else "without " + ", ".join(drop)
+        print(f"  {name:32s} {best / (len(parts) * m) * 1e9:7.1f}")
     # XLA on CPU writes every expensive op with several uses (and every per-sample value the
     # channel loop reads) to memory: count the N-element arrays of the optimised programs.
     grad = jax.grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum())
