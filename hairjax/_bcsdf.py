@@ -133,6 +133,7 @@ def _prepare(params, wo, wi, h=None):
 
 
 GRADIENTS = ("autodiff", "closed")
+CLOSED_MODEL = ("exact", "logistic")  # (longitudinal, detector) the closed-form adjoint is written for
 
 
 def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual):
@@ -145,14 +146,14 @@ def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal,
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
 def _near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
     """:func:`_near_field` (exact lobe, logistic detector) whose reverse mode is the closed-form adjoint."""
-    return _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, "exact", "logistic", residual)
+    return _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, *CLOSED_MODEL, residual)
 
 
 def _near_field_closed_fwd(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
     # symbolic_zeros: every differentiable argument arrives as CustomVJPPrimal(value, perturbed).
     values = jax.tree.map(lambda x: x.value, (params, sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal)
     geometry_perturbed = any(x.perturbed for x in jax.tree.leaves((sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal))
-    out = _near_field(*values, p_max, "exact", "logistic", residual)
+    out = _near_field(*values, p_max, *CLOSED_MODEL, residual)
     # Whether the angles need cotangents, as a static shape (residuals must be arrays).
     return out, (values, jnp.zeros((int(geometry_perturbed),)))
 
@@ -162,7 +163,7 @@ def _near_field_closed_bwd(p_max, residual, res, g):
     _, d_params = value_and_param_vjp(params, *angles, g, p_max=p_max, residual=residual)
     if need.shape[0] == 0:
         return (d_params,) + (None,) * len(angles)
-    _, vjp = jax.vjp(lambda *a: _near_field(params, *a, p_max, "exact", "logistic", residual), *angles)
+    _, vjp = jax.vjp(lambda *a: _near_field(params, *a, p_max, *CLOSED_MODEL, residual), *angles)
     return (d_params, *vjp(g))
 
 
@@ -174,7 +175,7 @@ _near_field_closed.defvjp(_near_field_closed_fwd, _near_field_closed_bwd, symbol
 
 
 def _check_closed(longitudinal, detector):
-    if (longitudinal, detector) != ("exact", "logistic"):
+    if (longitudinal, detector) != CLOSED_MODEL:
         raise ValueError(
             "the closed-form gradient is written for longitudinal='exact' and detector='logistic', "
             f"got longitudinal={longitudinal!r}, detector={detector!r}; use gradient='autodiff'"
@@ -241,7 +242,7 @@ def bcsdf_value_and_grad(params: HairParams, wo, wi, h, cotangent=None, *, p_max
 
     Returns ``(S, grad)`` with ``grad`` a :class:`HairParams` shaped like ``params``.
     """
-    _check_options(p_max, "exact", "logistic")
+    _check_options(p_max, *CLOSED_MODEL)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
     h = jnp.asarray(h)
     cotangent = jnp.ones((), jnp.result_type(sin_o, params.eta)) if cotangent is None else jnp.asarray(cotangent)
