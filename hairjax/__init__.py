@@ -16,6 +16,7 @@ from ._bcsdf import bcsdf_value_and_grad as bcsdf_value_and_grad
 from ._select import select_model as select_model
 from ._chunked import chunked as chunked
 from ._chunked import chunked_value_and_grad as chunked_value_and_grad
+from ._compile import compiler_options as compiler_options
 from ._select import ModelConfig as ModelConfig
 from ._sampling import pdf as pdf
 from ._sampling import sample as sample

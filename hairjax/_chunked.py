@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _compile
+
 # Sized so that one call's intermediates fit the 32 MB L3 cache: ~26 arrays per pair forward
 # (2^18 float32 pairs = 27 MB), ~130 for the gradient (2^16 pairs = 33 MB); halved for float64.
 FORWARD_CHUNK = 1 << 18
@@ -34,15 +36,19 @@ _jitted = weakref.WeakKeyDictionary()
 _value_and_grad = weakref.WeakKeyDictionary()
 
 
-def _cached(cache, fn, make):
-    """``make(fn)`` once per function object, so repeated calls reuse its executables."""
+def _cached(cache, fn, make, options):
+    """``_compile.jit(make(fn), options)`` once per function object and options, so repeated
+    calls reuse its executables."""
+    if options is None:
+        options = _compile.compiler_options()
+    key = tuple(sorted(options.items())) if isinstance(options, dict) else options
     try:
-        return cache[fn]
-    except (KeyError, TypeError):  # TypeError: not weak-referenceable, used uncached
+        return cache[fn][key]
+    except (KeyError, TypeError):  # TypeError: not weak-referenceable (used uncached) or bad options
         pass
-    out = make(fn)
+    out = _compile.jit(make(fn), options)
     try:
-        cache[fn] = out
+        cache.setdefault(fn, {})[key] = out
     except TypeError:
         pass
     return out
@@ -81,7 +87,7 @@ def _split(arrays, chunk):
     return n, [tuple(a[i:i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
 
 
-def chunked(fn, *, chunk=None):
+def chunked(fn, *, chunk=None, compiler_options=None):
     """``fn(params, *arrays)`` evaluated over the leading axis of ``arrays`` in compiled chunks.
 
     ``fn`` maps per-sample arrays (leading axis = samples; scalars are passed to every chunk)
@@ -90,27 +96,30 @@ def chunked(fn, *, chunk=None):
     chunks of ``chunk`` samples (the last one shorter, compiled once more) are evaluated by
     one jitted call each and concatenated. ``chunk=None``: 2^18 pairs in float32, 2^17 in
     float64 (the intermediates of one call then fit this CPU's 32 MB L3 cache).
+    ``compiler_options``: the XLA options of the compiled calls; ``None`` for
+    :func:`hairjax.compiler_options` (512-bit vectors on CPU), ``{}`` for XLA's defaults.
     """
 
     def run(params, *arrays):
         _, parts = _split(arrays, _default_chunk(FORWARD_CHUNK, arrays) if chunk is None else chunk)
-        f = _cached(_jitted, fn, jax.jit)
+        f = _cached(_jitted, fn, lambda g: g, compiler_options)
         return jnp.concatenate([f(params, *part) for part in parts], axis=0)
 
     return run
 
 
-def chunked_value_and_grad(loss, params, *arrays, chunk=None):
+def chunked_value_and_grad(loss, params, *arrays, chunk=None, compiler_options=None):
     """Value and gradient w.r.t. ``params`` of a loss that sums over samples, in compiled chunks.
 
     ``loss(params, *arrays)`` must be a scalar that is a sum of per-sample terms (e.g.
     ``jnp.sum(w * (hairjax.bcsdf(p, wo, wi, h) - target) ** 2)`` with w and target among the
     arrays), so that the total is the sum over chunks. Returns ``(value, grad)`` as
     ``jax.value_and_grad(loss)(params, *arrays)`` would, with ``grad`` shaped like ``params``.
-    ``chunk=None``: 2^16 samples in float32, 2^15 in float64.
+    ``chunk=None``: 2^16 samples in float32, 2^15 in float64. ``compiler_options`` as for
+    :func:`chunked`.
     """
     _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)
-    vg = _cached(_value_and_grad, loss, lambda f: jax.jit(jax.value_and_grad(f)))
+    vg = _cached(_value_and_grad, loss, jax.value_and_grad, compiler_options)
     value, grad = vg(params, *parts[0])
     for part in parts[1:]:
         v, g = vg(params, *part)

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _compile
 from ._bcsdf import bcsdf, bcsdf_far
 from ._params import HairParams
 
@@ -189,14 +190,15 @@ def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor
 
 def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 16, reps: int = 5) -> float:
     """ns per evaluation of the jitted configuration on ``pairs`` random pairs (best of ``reps``:
-    on a shared machine the minimum is the least disturbed figure)."""
+    on a shared machine the minimum is the least disturbed figure), compiled with
+    :func:`hairjax.compiler_options` as the chunked drivers are."""
     wo, wi, h = probe_pairs(pairs, seed=123)
     dt = config.dtype
     args = (jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), params), jnp.asarray(wo, dt), jnp.asarray(wi, dt), jnp.asarray(h, dt))
     if config.field == "near":
-        fn = jax.jit(lambda p, a, b, c: bcsdf(p, a, b, c, **config.kwargs))
+        fn = _compile.jit(lambda p, a, b, c: bcsdf(p, a, b, c, **config.kwargs))
     else:
-        fn = jax.jit(lambda p, a, b, c: bcsdf_far(p, a, b, **config.kwargs))
+        fn = _compile.jit(lambda p, a, b, c: bcsdf_far(p, a, b, **config.kwargs))
     fn(*args).block_until_ready()
     ts = []
     for _ in range(reps):

@@ -64,3 +64,29 @@ def test_chunked_rejects_bad_arguments():
     # the kernel's own validation still names the argument
     with pytest.raises(Exception, match="h must be finite and in"):
         hairjax.chunked(hairjax.bcsdf, chunk=4)(PARAMS, wo, wi, h.at[7].set(2.0))
+
+
+def test_compiler_options_are_per_kernel_and_leave_values_alone(monkeypatch):
+    """The drivers compile with hairjax.compiler_options() (512-bit vectors on CPU) unless told
+    otherwise. Expected values: the same driver compiled with XLA's defaults ({}); elementwise
+    code at another vector width may contract multiply-adds differently, so float32 values
+    agree to a few ulps (2e-6), float64 to 1e-13."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert hairjax.compiler_options("cpu") == {"xla_cpu_prefer_vector_width": 512}
+    assert hairjax.compiler_options("gpu") == {}
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
+    assert hairjax.compiler_options("cpu") == {}  # the user's own XLA_FLAGS choice is kept
+    monkeypatch.delenv("XLA_FLAGS")
+    wo, wi, h = _pairs(3000, seed=2)
+    for dtype, rtol in ((jnp.float32, 2e-6), (jnp.float64, 1e-13)):
+        p = jax.tree.map(lambda x: jnp.asarray(x, dtype), PARAMS)
+        args = (wo.astype(dtype), wi.astype(dtype), h.astype(dtype))
+        wide = hairjax.chunked(hairjax.bcsdf, chunk=1024)(p, *args)
+        plain = hairjax.chunked(hairjax.bcsdf, chunk=1024, compiler_options={})(p, *args)
+        assert wide.dtype == plain.dtype == dtype
+        np.testing.assert_allclose(wide, plain, rtol=rtol, atol=0)
+    with pytest.raises(TypeError, match="compiler_options must be a dict"):
+        hairjax.chunked(hairjax.bcsdf, compiler_options="wide")(PARAMS, wo, wi, h)
+    with pytest.raises(TypeError, match="compiler_options must be a dict"):
+        hairjax.chunked_value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum(), PARAMS, wo, wi, h,
+                                       compiler_options=512)
