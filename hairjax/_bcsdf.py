@@ -120,6 +120,19 @@ def direction_angles(w):
     return sin_theta, cos_theta, safe_atan2(z, y)
 
 
+def relative_azimuth(wo, wi):
+    """phi_i - phi_o wrapped to [-pi, pi], as one atan2 (one divide) of the product of the
+    unit complex numbers e^{i phi_i} e^{-i phi_o} = (y_i + i z_i)(y_o - i z_o) / (cos t_i cos t_o).
+
+    The difference of two atan2 would be two divides with several uses each, i.e. two more
+    arrays written to memory by XLA on CPU (docs/performance.md). The lobes depend on phi only
+    through wrapped differences, so the 2 pi this can differ from phi_i - phi_o by is immaterial.
+    0 where either direction lies along the axis (its azimuth is undefined).
+    """
+    yo, zo, yi, zi = wo[..., 1], wo[..., 2], wi[..., 1], wi[..., 2]
+    return safe_atan2(yo * zi - zo * yi, yo * yi + zo * zi)
+
+
 def _prepare(params, wo, wi, h=None):
     """Angles of both directions, and the validation rules of every input (applied to the result)."""
     wo, wi = jnp.asarray(wo), jnp.asarray(wi)
@@ -127,9 +140,9 @@ def _prepare(params, wo, wi, h=None):
     if h is not None:
         h = jnp.asarray(h)
         rules.append(h_rule(h))
-    sin_o, cos_o, phi_o = direction_angles(wo)
-    sin_i, cos_i, phi_i = direction_angles(wi)
-    return rules, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o
+    sin_o, cos_o, _ = direction_angles(wo)
+    sin_i, cos_i, _ = direction_angles(wi)
+    return rules, sin_o, cos_o, sin_i, cos_i, relative_azimuth(wo, wi)
 
 
 GRADIENTS = ("autodiff", "closed")
