@@ -15,7 +15,9 @@ Rows (ns per evaluation = time / N; one evaluation = one direction pair, all 3 R
   parameters (eta, sigma_a[3], beta_m, beta_n, alpha), longitudinal="mitsuba" (Mitsuba's
   Bessel approximation, the like-for-like row) and the default "exact";
   the default bcsdf through hairjax.chunked (--chunk pairs per compiled call; its gradient through
-  hairjax.chunked_value_and_grad, --grad-chunk pairs), the way to run large batches (docs/performance.md);
+  hairjax.chunked_value_and_grad, --grad-chunk pairs), the way to run large batches (docs/performance.md),
+  compiled with hairjax.compiler_options() (512-bit vectors on CPU) as the library does, and the
+  same forward compiled with XLA's default options ("XLA default options");
   the gradient with gradient="closed" (the closed-form parameter adjoint), in one call and
   chunked, and bcsdf_value_and_grad (value and gradient of sum(S) in one pass), chunked;
   hairjax bcsdf_far (default: 64-node quadrature over h), forward and gradient, in chunks, on the
@@ -130,7 +132,7 @@ def _sum_loss_closed(prm, a, b, c):
     return hairjax.bcsdf(prm, a, b, c, gradient="closed").sum()
 
 
-_fused = jax.jit(hairjax.bcsdf_value_and_grad)
+_fused = jax.jit(hairjax.bcsdf_value_and_grad, compiler_options=hairjax.compiler_options())
 
 
 def chunked_fused(params, wo, wi, h, chunk):
@@ -198,6 +200,15 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     rows.append((f"hairjax chunked[{args.grad_chunk or 'default'}] bcsdf[exact] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
     out[key] = (t_f / n, t_g / n)
     t_fwd = t_f
+    # The chunked drivers compile with hairjax.compiler_options() (512-bit vectors on CPU);
+    # the same forward compiled with XLA's default options, for comparison.
+    run_d = hairjax.chunked(hairjax.bcsdf, chunk=chunk, compiler_options={})
+    t0 = time.perf_counter()
+    jax.block_until_ready(run_d(params, wo_j, wi_j, h_j))
+    tc_d = time.perf_counter() - t0
+    t_d = best_time(lambda: run_d(params, wo_j, wi_j, h_j).block_until_ready(), reps)
+    rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward, XLA default options", dtype, t_d / n * 1e9, tc_d))
+    out["chunked, XLA defaults"] = (t_d / n, None)  # forward only
     # The library's gradient chunk (2^16 float32) also suits the closed-form adjoint: at 2^18 it
     # measured 1.7x slower per pair (docs/performance.md).
     grad_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_CHUNK, (wo_j,))
@@ -321,14 +332,15 @@ def main():
 
     print("\nratios (same process, same pairs)")
     for dt, r in hj.items():
-        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "bcsdf[exact] closed", "chunked", "chunked closed",
-                    "chunked fused", "far"):
+        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "bcsdf[exact] closed", "chunked",
+                    "chunked, XLA defaults", "chunked closed", "chunked fused", "far"):
             if key not in r:
                 continue
             tf, tg = r[key]
-            line = f"  {dt} {key:<22} grad/forward = {tg / tf:5.2f}"
+            line = f"  {dt} {key:<22} grad/forward = " + (f"{tg / tf:5.2f}" if tg else "    -")
             if mit:
-                line += f" | forward / Mitsuba = {tf / mit[0]:6.2f} (target <= 2) | grad / Mitsuba grad = {tg / mit[1]:6.3f} (target <= 0.4)"
+                line += f" | forward / Mitsuba = {tf / mit[0]:6.2f} (target <= 2)"
+                line += f" | grad / Mitsuba grad = {tg / mit[1]:6.3f} (target <= 0.4)" if tg else ""
             if dt in npy:
                 line += f" | forward / NumPy = {tf / npy[dt][0]:6.3f}"
             print(line)

@@ -1,9 +1,11 @@
 """Forward, autodiff gradient, closed-form gradient and bcsdf_value_and_grad by chunk size.
 
-Run: python experiments/benchmarks/bench_gradient_chunks.py [CHUNK ...]
+Run: python experiments/benchmarks/bench_gradient_chunks.py [--xla-defaults] [CHUNK ...]
 (float32, 2^20 pairs in pre-sliced chunks, the four rows interleaved, fastest of 5; default
 chunks 2^14, 2^16, 2^18 and one call). Prints ns per evaluation (one pair, 3 channels) and
 each gradient's cost over the forward's at the same chunk size (docs/performance.md).
+Compiled with hairjax.compiler_options() (512-bit vectors on CPU), as hairjax's chunked
+drivers are; ``--xla-defaults`` compiles with XLA's default options instead.
 """
 
 import sys
@@ -28,12 +30,21 @@ wo, wi = unit(), unit()
 h = rng.uniform(-1, 1, N).astype(np.float32)
 f32 = np.float32
 p = hairjax.HairParams(f32(1.55), np.asarray([0.2, 0.4, 0.8], f32), f32(0.3), f32(0.3), f32(0.035))
-fwd = jax.jit(hairjax.bcsdf)
-auto = jax.jit(jax.value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum()))
-closed = jax.jit(jax.value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c, gradient="closed").sum()))
-fused = jax.jit(hairjax.bcsdf_value_and_grad)
+argv = sys.argv[1:]
+options = {} if "--xla-defaults" in argv else hairjax.compiler_options()
+print(f"compiler_options = {options}")
+
+
+def jit(f):
+    return jax.jit(f, compiler_options=options) if options else jax.jit(f)
+
+
+fwd = jit(hairjax.bcsdf)
+auto = jit(jax.value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum()))
+closed = jit(jax.value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c, gradient="closed").sum()))
+fused = jit(hairjax.bcsdf_value_and_grad)
 fns = dict(fwd=fwd, auto=auto, closed=closed, fused=fused)
-chunks = [int(c) for c in sys.argv[1:]] or [1 << 14, 1 << 16, 1 << 18, N]
+chunks = [int(c) for c in argv if c != "--xla-defaults"] or [1 << 14, 1 << 16, 1 << 18, N]
 
 for c in chunks:
     parts = [(jnp.asarray(wo[i:i+c]), jnp.asarray(wi[i:i+c]), jnp.asarray(h[i:i+c])) for i in range(0, N, c)]
