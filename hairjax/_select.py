@@ -20,6 +20,9 @@ Error: max over channels, probe pairs and parameter samples of
 1 / (4 pi)), the measure used by ``docs/stability.md``. The search ranks candidates by a cost
 model, evaluates errors (unjitted, on a small probe set) from the cheapest up, and times the
 cheapest few that pass with ``jit`` on ``time_pairs`` pairs; the fastest measured wins.
+Far field: the search starts at the lowest quadrature order at which the most faithful
+variant (p_max 3 + residual, exact Bessel, float64) passes, and a failing candidate is
+rejected at its first parameter sample over the target (the range's corners come first).
 """
 
 import math
@@ -173,19 +176,30 @@ def reference_values(field, params_list, wo, wi, h):
     return np.stack([np.asarray(_reference(field, p, wo, wi, h)) for p in params_list])
 
 
-def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor: float = 1e-3) -> float:
+def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor: float = 1e-3, stop_above=None) -> float:
     """Max relative error (with ``floor``) of ``config`` against the reference over the samples.
 
-    Near field: all samples in one call (parameters stacked on a leading axis).
+    Near field: all samples in one call (parameters stacked on a leading axis). Far field:
+    one call per sample, in the order given; with ``stop_above``, the loop stops at the first
+    sample whose error exceeds it and returns that error (a lower bound of the max, enough to
+    reject the candidate: most candidates fail on the range's corners, which
+    :func:`select_model` puts first).
     """
     ref = np.asarray(refs if refs is not None else reference_values(config.field, params_list, wo, wi, h))
+
+    def error(v, r):
+        e = np.abs(v - r) / np.maximum(np.abs(r), floor)
+        return float(np.max(np.where(np.isfinite(v), e, np.inf)))
+
     if config.field == "near":
-        v = np.asarray(config(_stack(params_list), wo[None], wi[None], h[None]), np.float64)
-    else:  # the far field's node axis does not broadcast against batched parameters: loop
-        v = np.stack([np.asarray(config(p, wo, wi, h), np.float64) for p in params_list])
-    e = np.abs(v - ref) / np.maximum(np.abs(ref), floor)
-    e = np.where(np.isfinite(v), e, np.inf)
-    return float(np.max(e))
+        return error(np.asarray(config(_stack(params_list), wo[None], wi[None], h[None]), np.float64), ref)
+    # The far field's node axis does not broadcast against batched parameters: loop.
+    worst = 0.0
+    for p, r in zip(params_list, ref):
+        worst = max(worst, error(np.asarray(config(p, wo, wi, h), np.float64), r))
+        if stop_above is not None and worst > stop_above:
+            break
+    return worst
 
 
 def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 16, reps: int = 5) -> float:
@@ -265,7 +279,7 @@ def select_model(
     if params is None:
         params_list = [HairParams()]
     elif isinstance(params, dict):
-        params_list = sample_params(params, samples, seed) + corner_params(params)
+        params_list = corner_params(params) + sample_params(params, samples, seed)  # corners first: see model_error
     else:
         params_list = _as_list(params)
     wo, wi, h = probe_pairs(pairs, seed)
@@ -274,12 +288,22 @@ def select_model(
     passing = []
     best_proxy = math.inf
     errors = {}
-    for c in candidates(field):
+    pool = candidates(field)
+    if field == "far":
+        # The quadrature order sets the far field's error floor (aliasing of narrow lobes): an
+        # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
+        # is not searched with cruder variants, whose lobe errors come on top. This skips
+        # ~90 % of the candidates, each one eager far-field call or more.
+        faithful = (ModelConfig("far", REFERENCE_P_MAX, True, "exact", o, "float64") for o in FAR_ORDERS)
+        floor_order = next((c.order for c in faithful
+                            if model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target) <= target), None)
+        pool = [c for c in pool if floor_order is not None and c.order >= floor_order]
+    for c in pool:
         if len(passing) >= time_best or _proxy_cost(c) > 2.0 * best_proxy:
             break
-        e = model_error(c, params_list, wo, wi, h, refs, floor=floor)
-        errors[c] = e
-        if e <= target:
+        e = model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+        if e <= target:  # evaluated on every sample (a rejected candidate's error may be partial)
+            errors[c] = e
             passing.append(c)
             best_proxy = min(best_proxy, _proxy_cost(c))
     if not passing:
