@@ -25,11 +25,12 @@ tests/test_bcsdf.py.
 import jax
 import jax.numpy as jnp
 
-from ._attenuation import absorb, attenuation_partials, exit_azimuth_from_angles, path_geometry, refraction_angle, residual_partials
-from ._azimuthal import azimuthal_scale, trimmed_logistic, trimmed_logistic_log_partials
+from ._attenuation import absorb, attenuation_partials, path_geometry, refraction_angle, residual_partials
+from ._azimuthal import azimuthal_scale, lobe_offset, trimmed_logistic, trimmed_logistic_log_partials
 from ._longitudinal import _log_mp_exact_parts, lobe_variance_factor, longitudinal_variance, tilted_with_derivative
 from ._params import HairParams
-from ._safe import PI, safe_asin, wrap_angle
+from ._projection import project
+from ._safe import PI
 
 
 def _with_derivative(fn, x):
@@ -54,7 +55,7 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     """S (..., C) and d/dparams sum(g S) as a :class:`HairParams`, for unvalidated angles.
 
     Inputs as the near-field kernel of :func:`hairjax.bcsdf` takes them (sines and cosines of
-    both inclinations, phi = phi_i - phi_o, the offset h) and a cotangent g that broadcasts
+    both inclinations, phi = phi_i - phi_o as an Azimuth e^{i phi}, the offset h) and a cotangent g that broadcasts
     against S. Exact longitudinal lobe, logistic detector.
     """
     eta, sigma_a, alpha = params.eta, params.sigma_a, params.alpha
@@ -83,11 +84,13 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
         dm_alpha.append(None if d_sin_t is None else m_p * (d_cos * cos_i * d_cos_t - sin_i * d_sin_t / v))
 
     # Azimuthal lobes N_p, their s-derivatives and their derivatives in the argument.
+    # x_p = phi - Phi_p from the kernel's own complex products (phi is an Azimuth, e^{i phi});
+    # its eta-derivative is -2 p d gamma_t / d eta (below).
     s, d_s = _with_derivative(azimuthal_scale, params.beta_n)
-    gamma_i = safe_asin(h)
+    ray = project(h, sin_o, cos_o, eta)
     n, dn_s, dn_x = [], [], []
     for p in range(p_max):
-        x = wrap_angle(phi - exit_azimuth_from_angles(p, gamma_i, gamma_t))
+        x = lobe_offset(p, phi, h, ray.cos_gamma_i, ray.sin_gamma_t, ray.cos_gamma_t)
         n_p = trimmed_logistic(x, s)
         d_log_x, d_log_s = trimmed_logistic_log_partials(x, s)
         n.append(n_p)

@@ -21,7 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._safe import PI, TWO_PI, wrap_angle
+from typing import NamedTuple
+
+from ._safe import PI, TWO_PI, safe_atan2, wrap_angle
 
 DETECTORS = ("logistic", "gaussian")
 SQRT_PI_OVER_8 = 0.6266570686577501
@@ -90,6 +92,43 @@ def detector(x, s, kind: str = "logistic"):
     if kind == "gaussian":
         return wrapped_gaussian(x, s)
     raise ValueError(f"detector must be one of {DETECTORS}, got {kind!r}")
+
+
+class Azimuth(NamedTuple):
+    """e^{i phi}, phi = phi_i - phi_o, as an unnormalised complex number: (cos phi, sin phi)
+    times any positive factor (angles taken of it are scale-free)."""
+
+    re: jnp.ndarray
+    im: jnp.ndarray
+
+    @property
+    def angle(self):
+        """phi in [-pi, pi]."""
+        return safe_atan2(self.im, self.re)
+
+
+def lobe_offset(p: int, azimuth: Azimuth, sin_gamma_i, cos_gamma_i, sin_gamma_t, cos_gamma_t):
+    """x_p = phi - Phi(p, h) wrapped to [-pi, pi], Phi = 2 p gamma_t - 2 gamma_i + p pi.
+
+    Formed as the angle of e^{i phi} e^{2 i gamma_i} (e^{-i gamma_t})^{2p} (-1)^p, one atan2
+    of products of unit complex numbers, rather than from the angles gamma_i = asin h and
+    gamma_t: those two inverse sines cost two divides with several uses each (arrays that XLA
+    on CPU writes to memory) and their polynomials are recomputed in every lobe
+    (docs/performance.md). The same angle up to rounding, and no cancellation of large angles.
+    """
+    # e^{2 i gamma_i} = (cos^2 - sin^2, 2 sin cos) of gamma_i.
+    re = cos_gamma_i * cos_gamma_i - sin_gamma_i * sin_gamma_i
+    im = 2.0 * sin_gamma_i * cos_gamma_i
+    re, im = azimuth.re * re - azimuth.im * im, azimuth.re * im + azimuth.im * re
+    if p > 0:
+        # e^{-2 i gamma_t}, raised to the p-th power by repeated multiplication (p is small).
+        t_re = cos_gamma_t * cos_gamma_t - sin_gamma_t * sin_gamma_t
+        t_im = -2.0 * sin_gamma_t * cos_gamma_t
+        for _ in range(p):
+            re, im = re * t_re - im * t_im, re * t_im + im * t_re
+    if p % 2:
+        re, im = -re, -im
+    return safe_atan2(im, re)
 
 
 def np_near(phi, phi_p, s, kind: str = "logistic"):

@@ -20,10 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._adjoint import value_and_param_vjp
-from ._attenuation import absorb, attenuation_from_factors, exit_azimuth_kernel, path_factors, path_geometry, residual_from_factors
-from ._azimuthal import DETECTORS, azimuthal_scale, np_near
+from ._attenuation import absorb, attenuation_from_factors, path_factors, path_geometry, residual_from_factors
+from ._azimuthal import DETECTORS, Azimuth, azimuthal_scale, detector as azimuthal_detector, lobe_offset
 from ._longitudinal import BESSEL_MODES, TILT_MULTIPLE, gaussian_mp, lobe_variance_factor, longitudinal_variance, mp, tilted  # noqa: F401 (re-exported)
 from ._params import HairParams, params_rules
+from ._projection import project
 from ._safe import PI, safe_atan2, safe_sqrt
 from ._validate import checked, direction_rule, h_rule
 
@@ -56,19 +57,27 @@ def longitudinal_lobes(params: HairParams, sin_theta_o, cos_theta_o, sin_theta_i
     return lobes
 
 
-def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, phi, h, *, p_max, detector):
-    """[N_p(phi; h) for p < p_max], per sample (no channel axis)."""
+def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimuth, h, *, p_max, detector):
+    """[N_p(phi; h) for p < p_max], per sample (no channel axis).
+
+    ``azimuth``: e^{i phi} as an :class:`Azimuth` (what :func:`relative_azimuth` gives), or the
+    angle phi itself (converted with cos and sin).
+    """
+    if not isinstance(azimuth, Azimuth):
+        azimuth = Azimuth(jnp.cos(azimuth), jnp.sin(azimuth))
     s = azimuthal_scale(params.beta_n)
-    return [np_near(phi, exit_azimuth_kernel(p, h, sin_theta_o, cos_theta_o, params.eta), s, detector) for p in range(p_max)]
+    ray = project(h, sin_theta_o, cos_theta_o, params.eta)
+    offsets = [lobe_offset(p, azimuth, h, ray.cos_gamma_i, ray.sin_gamma_t, ray.cos_gamma_t) for p in range(p_max)]
+    return [azimuthal_detector(x, s, detector) for x in offsets]
 
 
-def azimuthal_attenuated(params: HairParams, sin_theta_o, cos_theta_o, phi, h, *, p_max, detector):
+def azimuthal_attenuated(params: HairParams, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector):
     """[A_p N_p for p < p_max] + [A_residual / (2 pi)], each (..., C), at offsets h.
 
     ``h`` broadcasts against the sample arrays (it may carry an extra quadrature axis).
     """
     pf = path_factors(h, sin_theta_o, cos_theta_o, params.eta, params.sigma_a, channel_axis=True)
-    n = azimuthal_lobes(params, sin_theta_o, cos_theta_o, phi, h, p_max=p_max, detector=detector)
+    n = azimuthal_lobes(params, sin_theta_o, cos_theta_o, azimuth, h, p_max=p_max, detector=detector)
     terms = [attenuation_from_factors(p, pf) * n_p[..., None] for p, n_p in enumerate(n)]
     terms.append(residual_from_factors(p_max, pf) * (1.0 / (2.0 * PI)))
     return terms
@@ -120,17 +129,20 @@ def direction_angles(w):
     return sin_theta, cos_theta, safe_atan2(z, y)
 
 
-def relative_azimuth(wo, wi):
-    """phi_i - phi_o wrapped to [-pi, pi], as one atan2 (one divide) of the product of the
-    unit complex numbers e^{i phi_i} e^{-i phi_o} = (y_i + i z_i)(y_o - i z_o) / (cos t_i cos t_o).
+def relative_azimuth(wo, wi) -> Azimuth:
+    """e^{i (phi_i - phi_o)} as the product (y_i + i z_i)(y_o - i z_o) = cos t_i cos t_o e^{i phi}.
 
-    The difference of two atan2 would be two divides with several uses each, i.e. two more
-    arrays written to memory by XLA on CPU (docs/performance.md). The lobes depend on phi only
-    through wrapped differences, so the 2 pi this can differ from phi_i - phi_o by is immaterial.
-    0 where either direction lies along the axis (its azimuth is undefined).
+    No angle is taken: the near-field lobes need only phi - Phi_p, formed from complex
+    products (:func:`hairjax._azimuthal.lobe_offset`), and ``.angle`` gives phi in [-pi, pi]
+    with one atan2 (the difference of two atan2 would be two divides with several uses each,
+    arrays that XLA on CPU writes to memory; docs/performance.md). The lobes depend on phi
+    only through wrapped differences. Where either direction lies along the axis (azimuth
+    undefined) phi = 0, as atan2 gives there.
     """
     yo, zo, yi, zi = wo[..., 1], wo[..., 2], wi[..., 1], wi[..., 2]
-    return safe_atan2(yo * zi - zo * yi, yo * yi + zo * zi)
+    re, im = yo * yi + zo * zi, yo * zi - zo * yi
+    axial = (re == 0) & (im == 0)
+    return Azimuth(jnp.where(axial, 1.0, re), im)
 
 
 def _prepare(params, wo, wi, h=None):
@@ -292,13 +304,16 @@ REFERENCE_ORDER, REFERENCE_PANELS = 16, 256
 
 
 def far_quadrature(params, sin_o, cos_o, phi, *, p_max, detector, order, panels):
-    """[(1/2) int A_p N_p dh] per lobe (+ residual), each (..., C), by Gauss-Legendre in gamma_i."""
+    """[(1/2) int A_p N_p dh] per lobe (+ residual), each (..., C), by Gauss-Legendre in gamma_i.
+
+    ``phi``: an :class:`Azimuth` or the angle (as :func:`azimuthal_lobes`)."""
     gamma, weight = gamma_nodes(order, panels)
     dtype = jnp.result_type(sin_o, params.eta)
     h = jnp.asarray(np.sin(gamma), dtype)
     weight = jnp.asarray(weight, dtype)
     ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731 - add the node axis
-    terms = azimuthal_attenuated(params, ex(sin_o), ex(cos_o), ex(phi), h, p_max=p_max, detector=detector)
+    phi = Azimuth(ex(phi.re), ex(phi.im)) if isinstance(phi, Azimuth) else ex(phi)
+    terms = azimuthal_attenuated(params, ex(sin_o), ex(cos_o), phi, h, p_max=p_max, detector=detector)
     return [jnp.einsum("...kc,k->...c", t, weight) for t in terms]
 
 
@@ -343,5 +358,5 @@ def bcsdf_far(
     else:
         from ._marschner import far_roots
 
-        an = far_roots(params, sin_o, cos_o, phi, p_max=p_max, cubic=(azimuthal == "marschner_cubic"), order=order)
+        an = far_roots(params, sin_o, cos_o, phi.angle, p_max=p_max, cubic=(azimuthal == "marschner_cubic"), order=order)
     return checked(combine(m, an, residual), rules)

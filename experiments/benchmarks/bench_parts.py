@@ -46,18 +46,19 @@ def unit(rng):
 
 def kernel_unchecked(p, wo, wi, h, drop=()):
     """The near-field kernel without validation; ``drop`` replaces parts by cheap stand-ins
-    ("M": every M_p = cos theta_i, "N": every N_p = cos phi, "geometry": F, 1 - F and l from
-    h alone) to see what each part costs (an ablation, not a model)."""
-    so, co, po = B.direction_angles(wo)
-    si, ci, pi_ = B.direction_angles(wi)
+    ("M": every M_p = cos theta_i, "N": every N_p = Re e^{i phi}, "geometry": F, 1 - F and l
+    from h alone) to see what each part costs (an ablation, not a model)."""
+    so, co, _ = B.direction_angles(wo)
+    si, ci, _ = B.direction_angles(wi)
+    azimuth = B.relative_azimuth(wo, wi)
     if "M" in drop:
         m = [ci] * 4
     else:
         m = B.longitudinal_lobes(p, so, co, si, ci, p_max=3, longitudinal="exact")
     if "N" in drop:
-        n = [jnp.cos(pi_ - po)] * 3
+        n = [azimuth.re] * 3
     else:
-        n = B.azimuthal_lobes(p, so, co, pi_ - po, h, p_max=3, detector="logistic")
+        n = B.azimuthal_lobes(p, so, co, azimuth, h, p_max=3, detector="logistic")
     if "geometry" in drop:
         geometry = PathGeometry(0.04 + 0.1 * h * h, 0.96 - 0.1 * h * h, 2.0 - h * h)
     else:
