@@ -52,29 +52,53 @@ def _atan_coefficients(degree: int):
     return tuple(float(ck / z_max**i) for i, ck in enumerate(c))
 
 
+def _scale_to_unit_binade(a, b, big):
+    """a and b times 2^-e, with 2^e the power of two of ``big`` (>= 0): big lands in [1, 2).
+
+    Integer operations on the exponent bits (cheap for XLA, unlike a divide); big = 0 or a
+    subnormal big gives a scale of at most 2^(bias), harmless there.
+    """
+    dtype = jnp.result_type(a, b)
+    info = jnp.finfo(dtype)
+    int_t = jnp.int64 if dtype == jnp.float64 else jnp.int32
+    mant = info.nmant
+    bias = info.maxexp - 1
+    exponent = (jax.lax.bitcast_convert_type(big, int_t) >> mant) & (2 * bias + 1)
+    scale = jax.lax.bitcast_convert_type(((2 * bias - exponent).astype(int_t)) << mant, dtype)
+    return a * scale, b * scale
+
+
 @jax.custom_jvp
 def atan2(y, x):
     """atan2(y, x) in (-pi, pi], as vector arithmetic (no libm call), 0 at the origin.
 
     XLA on CPU turns ``jnp.arctan2`` into one scalar libm call per element (2-19 ns each,
-    PERFORMANCE-NOTES.md); this form vectorises. Octant reduction to t = min/max in [0, 1],
-    then t > tan(pi/8) is mapped by atan(t) = pi/4 + atan((t - 1) / (t + 1)), and atan on
-    the reduced range is a polynomial in u^2 (:func:`_atan_coefficients`). Its derivative
-    is the exact (x dy - y dx) / (x^2 + y^2), 0 at the origin.
+    PERFORMANCE-NOTES.md); this form vectorises. Octant reduction to u = n / d in
+    [-tan(pi/8), tan(pi/8)] (n, d = small, big, or small - big, small + big for
+    t = small / big > tan(pi/8), by atan(t) = pi/4 + atan((t - 1) / (t + 1))), and atan(u) =
+    u P(u^2) with P the polynomial of :func:`_atan_coefficients`, written homogeneously as
+    n H(n^2, d^2) / d^(2K+1) so that the one divide has one use: XLA on CPU then fuses it into
+    its consumer instead of writing it to memory. n and d are first scaled by a power of two
+    (exact) so that d^(2K+1) cannot underflow. Its derivative is the exact
+    (x dy - y dx) / (x^2 + y^2), 0 at the origin.
     """
     ax, ay = jnp.abs(x), jnp.abs(y)
     big, small = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
-    # One divide: u = t or (t - 1) / (t + 1) with t = small / big, formed directly from
-    # small and big (XLA on CPU writes every divide with several uses to memory).
     reduce = small > _TAN_PI_8 * big
-    den = jnp.where(reduce, small + big, big)
-    u = jnp.where(reduce, small - big, small) / jnp.where(den > 0, den, 1.0)
-    z = u * u
+    n = jnp.where(reduce, small - big, small)
+    d = jnp.where(reduce, small + big, big)
+    n, d = _scale_to_unit_binade(n, d, big)
     degree = 9 if jnp.result_type(y, x) == jnp.float64 else 4
-    poly = 0.0
-    for c in reversed(_atan_coefficients(degree)):
-        poly = poly * z + c
-    a = u * poly + jnp.where(reduce, 0.25 * PI, 0.0)
+    a, b = n * n, d * d
+    # H(a, b) = sum_k c_k a^k b^(K-k) by Horner in a with powers of b; d^(2K+1) = d b^K.
+    coefficients = _atan_coefficients(degree)
+    poly, b_power = coefficients[-1], 1.0
+    for c in reversed(coefficients[:-1]):
+        b_power = b_power * b
+        poly = poly * a + c * b_power
+    den = d * b_power
+    u_poly = n * poly / jnp.where(den > 0, den, 1.0)
+    a = u_poly + jnp.where(reduce, 0.25 * PI, 0.0)
     a = jnp.where(ay > ax, 0.5 * PI - a, a)
     a = jnp.where(x < 0, PI - a, a)
     return jnp.where(y < 0, -a, a)
