@@ -23,7 +23,7 @@ import numpy as np
 
 from typing import NamedTuple
 
-from ._safe import PI, TWO_PI, safe_atan2, wrap_angle
+from ._safe import PI, TWO_PI, atan2_fusable, safe_atan2, wrap_angle
 
 DETECTORS = ("logistic", "gaussian")
 SQRT_PI_OVER_8 = 0.6266570686577501
@@ -128,7 +128,7 @@ def lobe_offset(p: int, azimuth: Azimuth, sin_gamma_i, cos_gamma_i, sin_gamma_t,
             re, im = re * t_re - im * t_im, re * t_im + im * t_re
     if p % 2:
         re, im = -re, -im
-    return safe_atan2(im, re)
+    return atan2_fusable(im, re)  # one consumer (the detector): its divide fuses
 
 
 def np_near(phi, phi_p, s, kind: str = "logistic"):

@@ -1,12 +1,14 @@
 """Large batches in cache-sized compiled calls (docs/performance.md).
 
-XLA on CPU writes a kernel's shared intermediates to memory (~26 arrays per evaluation for
-:func:`hairjax.bcsdf`, ~130 for its gradient). One call on 1e6 direction pairs makes those
-arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the call
-becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^16 (gradient), each call's
-arrays stay in cache and both cores still share every call (measured at 1e6 pairs: forward
-~2.3x, gradient ~2x faster; docs/performance.md). A ``lax.map`` over chunks inside one program does not do this: XLA runs a loop
-body on one core.
+XLA on CPU writes a kernel's shared intermediates to memory (~21 arrays per evaluation for
+:func:`hairjax.bcsdf`, ~130 for its autodiff gradient). One call on 1e6 direction pairs makes
+those arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the
+call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^16 (gradient), each
+call's arrays stay in cache, and both cores still share every call (XLA runs independent
+fusions at the same time); measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster
+(docs/performance.md). A ``lax.map`` over chunks inside one program does not do this: XLA
+runs a loop body on one core. The calls are compiled with :func:`hairjax.compiler_options`
+(512-bit vectors on CPU) unless ``compiler_options`` says otherwise.
 
 These drivers are for eager use (outside ``jit``): they dispatch one compiled call per chunk.
 Inside your own ``jit`` or ``grad``, call the function directly.

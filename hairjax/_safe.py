@@ -68,49 +68,76 @@ def _scale_to_unit_binade(a, b, big):
     return a * scale, b * scale
 
 
-@jax.custom_jvp
-def atan2(y, x):
-    """atan2(y, x) in (-pi, pi], as vector arithmetic (no libm call), 0 at the origin.
-
-    XLA on CPU turns ``jnp.arctan2`` into one scalar libm call per element (2-19 ns each,
-    PERFORMANCE-NOTES.md); this form vectorises. Octant reduction to u = n / d in
-    [-tan(pi/8), tan(pi/8)] (n, d = small, big, or small - big, small + big for
-    t = small / big > tan(pi/8), by atan(t) = pi/4 + atan((t - 1) / (t + 1))), and atan(u) =
-    u P(u^2) with P the polynomial of :func:`_atan_coefficients`, written homogeneously as
-    n H(n^2, d^2) / d^(2K+1) so that the one divide has one use: XLA on CPU then fuses it into
-    its consumer instead of writing it to memory. n and d are first scaled by a power of two
-    (exact) so that d^(2K+1) cannot underflow. Its derivative is the exact
-    (x dy - y dx) / (x^2 + y^2), 0 at the origin.
-    """
+def _atan2(y, x, single_use_divide):
+    """atan2(y, x) in (-pi, pi], 0 at the origin; see :func:`atan2` and :func:`atan2_fusable`."""
     ax, ay = jnp.abs(x), jnp.abs(y)
     big, small = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    # u = n / d in [-tan(pi/8), tan(pi/8)]: t = small / big, or (t - 1) / (t + 1) above tan(pi/8).
     reduce = small > _TAN_PI_8 * big
     n = jnp.where(reduce, small - big, small)
     d = jnp.where(reduce, small + big, big)
-    n, d = _scale_to_unit_binade(n, d, big)
     degree = 9 if jnp.result_type(y, x) == jnp.float64 else 4
-    a, b = n * n, d * d
-    # H(a, b) = sum_k c_k a^k b^(K-k) by Horner in a with powers of b; d^(2K+1) = d b^K.
     coefficients = _atan_coefficients(degree)
-    poly, b_power = coefficients[-1], 1.0
-    for c in reversed(coefficients[:-1]):
-        b_power = b_power * b
-        poly = poly * a + c * b_power
-    den = d * b_power
-    u_poly = n * poly / jnp.where(den > 0, den, 1.0)
+    if single_use_divide:
+        # u P(u^2) = n H(n^2, d^2) / d^(2K+1), H the homogeneous form of P, after scaling n and
+        # d by a power of two (exact) so that d^(2K+1) cannot underflow.
+        n, d = _scale_to_unit_binade(n, d, big)
+        a, b = n * n, d * d
+        poly, b_power = coefficients[-1], 1.0
+        for c in reversed(coefficients[:-1]):
+            b_power = b_power * b
+            poly = poly * a + c * b_power
+        den = d * b_power
+        u_poly = n * poly / jnp.where(den > 0, den, 1.0)
+    else:
+        u = n / jnp.where(d > 0, d, 1.0)
+        z = u * u
+        poly = 0.0
+        for c in reversed(coefficients):
+            poly = poly * z + c
+        u_poly = u * poly
     a = u_poly + jnp.where(reduce, 0.25 * PI, 0.0)
     a = jnp.where(ay > ax, 0.5 * PI - a, a)
     a = jnp.where(x < 0, PI - a, a)
     return jnp.where(y < 0, -a, a)
 
 
-@atan2.defjvp
-def _atan2_jvp(primals, tangents):
-    y, x = primals
-    dy, dx = tangents
-    r2 = x * x + y * y
-    nonzero = r2 > 0
-    return atan2(y, x), jnp.where(nonzero, (x * dy - y * dx) / jnp.where(nonzero, r2, 1.0), 0.0)
+@jax.custom_jvp
+def atan2(y, x):
+    """atan2(y, x) in (-pi, pi], as vector arithmetic (no libm call), 0 at the origin.
+
+    XLA on CPU turns ``jnp.arctan2`` into one scalar libm call per element (2-19 ns each,
+    PERFORMANCE-NOTES.md); this form vectorises. Octant reduction to t = min/max in [0, 1],
+    then t > tan(pi/8) is mapped by atan(t) = pi/4 + atan((t - 1) / (t + 1)), and atan on
+    the reduced range is a polynomial in u^2 (:func:`_atan_coefficients`), with u formed by
+    one divide. Its derivative is the exact (x dy - y dx) / (x^2 + y^2), 0 at the origin.
+    """
+    return _atan2(y, x, False)
+
+
+@jax.custom_jvp
+def atan2_fusable(y, x):
+    """:func:`atan2` for a result with one consumer: the same angle (float32 max error
+    against NumPy 2.55e-7 against 2.46e-7, float64 8.9e-16 for both), with the polynomial
+    written homogeneously, n H(n^2, d^2) / d^(2K+1), so that its one divide has one use and
+    XLA on CPU fuses it into the consumer instead of writing it to memory. Where the angle
+    has several consumers (gamma_t in every lobe) XLA would then recompute the whole chain
+    in each of them, so :func:`atan2` (whose quotient is written once) is the default."""
+    return _atan2(y, x, True)
+
+
+def _atan2_jvp(fn):
+    def jvp(primals, tangents):
+        y, x = primals
+        dy, dx = tangents
+        r2 = x * x + y * y
+        nonzero = r2 > 0
+        return fn(y, x), jnp.where(nonzero, (x * dy - y * dx) / jnp.where(nonzero, r2, 1.0), 0.0)
+    return jvp
+
+
+atan2.defjvp(_atan2_jvp(atan2))
+atan2_fusable.defjvp(_atan2_jvp(atan2_fusable))
 
 
 def safe_asin(x):
