@@ -17,11 +17,11 @@ Detectors, both parameterised by Chiang's logistic scale s:
   sigma^2 = pi^2 s^2 / 3 (d'Eon 2011 uses a wrapped Gaussian).
 """
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from typing import NamedTuple
 
 from ._safe import PI, TWO_PI, atan2_fusable, safe_atan2, wrap_angle
 

@@ -22,8 +22,8 @@ import numpy as np
 
 from . import _compile
 
-# Sized so that one call's intermediates fit the 32 MB L3 cache: ~26 arrays per pair forward
-# (2^18 float32 pairs = 27 MB), ~130 for the gradient (2^16 pairs = 33 MB); halved for float64.
+# Sized so that one call's intermediates fit the 32 MB L3 cache: ~21 arrays per pair forward
+# (2^18 float32 pairs = 22 MB), ~130 for the gradient (2^16 pairs = 33 MB); halved for float64.
 FORWARD_CHUNK = 1 << 18
 GRADIENT_CHUNK = 1 << 16
 

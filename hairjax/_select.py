@@ -294,14 +294,18 @@ def select_model(
         # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
         # is not searched with cruder variants, whose lobe errors come on top. This skips
         # ~90 % of the candidates, each one eager far-field call or more.
-        faithful = (ModelConfig("far", REFERENCE_P_MAX, True, "exact", o, "float64") for o in FAR_ORDERS)
-        floor_order = next((c.order for c in faithful
-                            if model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target) <= target), None)
+        floor_order = None
+        for order in FAR_ORDERS:
+            faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, "float64")
+            e = model_error(faithful, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+            if e <= target:  # passed on every sample: its error is complete, reused by the search below
+                errors[faithful], floor_order = e, order
+                break
         pool = [c for c in pool if floor_order is not None and c.order >= floor_order]
     for c in pool:
         if len(passing) >= time_best or _proxy_cost(c) > 2.0 * best_proxy:
             break
-        e = model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+        e = errors[c] if c in errors else model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
         if e <= target:  # evaluated on every sample (a rejected candidate's error may be partial)
             errors[c] = e
             passing.append(c)
