@@ -114,14 +114,22 @@ def lobe_sum(params: HairParams, m_lobes, n_lobes, geometry, residual: bool):
 
 
 def direction_angles(w):
-    """sin(theta), cos(theta), phi of directions in pbrt's frame (sin theta = w.x, phi = atan2(w.z, w.y)).
+    """sin(theta), cos(theta), phi of directions in pbrt's frame (sin theta = w.x / |w|, phi = atan2(w.z, w.y)).
 
-    cos(theta) = sqrt(w.y^2 + w.z^2) rather than sqrt(1 - w.x^2): the latter loses all but
-    a few bits near grazing in float32 (2 % error in cos at theta = 89.9 deg).
+    cos(theta) = sqrt(w.y^2 + w.z^2) / |w| rather than sqrt(1 - sin^2): the latter loses all
+    but a few bits near grazing in float32 (2 % error in cos at theta = 89.9 deg). Dividing
+    by |w| makes sin^2 + cos^2 = 1 to rounding for any direction the validation accepts
+    (unit to 1e-3). It is also what makes sin and cos contiguous arrays: XLA on CPU writes a
+    divide with several consumers to memory once, where a bare w.x would be re-read from
+    the (..., 3) input, strided, by every fusion that needs sin theta (~10 % of the forward;
+    docs/performance.md).
     """
-    sin_theta = jnp.clip(w[..., 0], -1.0, 1.0)
-    y, z = w[..., 1], w[..., 2]
-    cos_theta = jnp.minimum(safe_sqrt(y * y + z * z), 1.0)
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    rho2 = y * y + z * z
+    norm = safe_sqrt(x * x + rho2)
+    norm = jnp.where(norm > 0, norm, 1.0)
+    sin_theta = jnp.clip(x / norm, -1.0, 1.0)
+    cos_theta = jnp.minimum(safe_sqrt(rho2) / norm, 1.0)
     # Below eps^2 the direction is along the axis to working precision: take cos = 0 exactly,
     # so that derivatives like 1 / cos^2 (at eta = 1) cannot overflow (float32).
     tiny = jnp.finfo(jnp.result_type(cos_theta)).eps ** 2
