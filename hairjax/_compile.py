@@ -1,35 +1,59 @@
 """The XLA options hairjax compiles its own drivers with (docs/performance.md).
 
-XLA's CPU backend emits 256-bit vectors by default, even on CPUs with AVX-512. The option
-``xla_cpu_prefer_vector_width=512`` can be given per compiled function (``jax.jit(...,
-compiler_options=...)``), so hairjax sets it for the programs it compiles itself (the
-chunked drivers, select_model's timings) without touching the user's process-wide
-``XLA_FLAGS``. Measured on the 2-core AVX-512 VM of 2026-12-17: the near-field forward 1.5-1.8x
-faster, values bit-identical (``experiments/benchmarks/bench_bcsdf.py``, the "XLA default
-options" rows). On a CPU without AVX-512, LLVM's target features cap the width and the option
-changes nothing.
+Two per-compilation options of XLA's CPU backend, given through ``jax.jit(...,
+compiler_options=...)`` for the programs hairjax compiles itself (the chunked drivers,
+select_model's timings), without touching the user's process-wide ``XLA_FLAGS``:
+
+- ``xla_cpu_prefer_vector_width=512``: XLA emits 256-bit vectors by default, even on CPUs
+  with AVX-512. Measured on the 2-core AVX-512 VM of 2026-12-17: the near-field forward
+  1.5-1.8x faster, values bit-identical (``experiments/benchmarks/bench_bcsdf.py``, the "XLA
+  default options" rows). On a CPU without AVX-512, LLVM's target features cap the width
+  and the option changes nothing.
+- ``xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT``: by default
+  XLA hands reductions to the YNNPACK library, which sums hairjax's (N, C) and (N, 4)
+  gradient terms over N several times slower than XLA's own reduction loops; dots stay with
+  YNNPACK. Measured on the same VM (2^16 pairs per call, float32): the autodiff gradient of
+  ``sum(bcsdf)`` 2.3x faster (327 -> 143 ns per pair), the closed-form adjoint ~8 % faster,
+  the forward and the far field unchanged; the sums differ only by rounding order. The
+  option is experimental in XLA, so it is used only where this jaxlib accepts it.
 
 Inside your own ``jax.jit``, pass ``compiler_options=hairjax.compiler_options()`` for the
 same code.
 """
 
+import functools
 import os
 
 import jax
+import numpy as np
 
 VECTOR_WIDTH = "xla_cpu_prefer_vector_width"
+YNN_FUSION = "xla_cpu_experimental_ynn_fusion_type"
+_CPU_OPTIONS = {VECTOR_WIDTH: 512, YNN_FUSION: "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
+
+@functools.lru_cache(maxsize=None)
+def _accepted(name, value) -> bool:
+    """Whether this jaxlib's CPU compiler knows the option (one tiny compile per process)."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(np.float32(0)).compile()
+    except Exception:  # noqa: BLE001 - an unknown or malformed option: leave it out
+        return False
+    return True
 
 
 def compiler_options(backend=None):
     """XLA compile options for hairjax's kernels on ``backend`` (default: JAX's default backend).
 
-    ``{"xla_cpu_prefer_vector_width": 512}`` on CPU; ``{}`` on other backends, or when the
-    user already chose a vector width in ``XLA_FLAGS`` (their choice is kept). The result is a
-    new dict; pass it to ``jax.jit(f, compiler_options=...)``.
+    On CPU: ``{"xla_cpu_prefer_vector_width": 512, "xla_cpu_experimental_ynn_fusion_type":
+    "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}`` (module doc), less any option the user already
+    set in ``XLA_FLAGS`` (their choice is kept) or that this jaxlib does not accept; ``{}`` on
+    other backends. The result is a new dict; pass it to ``jax.jit(f, compiler_options=...)``.
     """
-    if (backend or jax.default_backend()) != "cpu" or VECTOR_WIDTH in os.environ.get("XLA_FLAGS", ""):
+    if (backend or jax.default_backend()) != "cpu":
         return {}
-    return {VECTOR_WIDTH: 512}
+    flags = os.environ.get("XLA_FLAGS", "")
+    return {k: v for k, v in _CPU_OPTIONS.items() if k not in flags and _accepted(k, v)}
 
 
 def jit(fn, options=None, **kwargs):

@@ -67,24 +67,41 @@ def test_chunked_rejects_bad_arguments():
 
 
 def test_compiler_options_are_per_kernel_and_leave_values_alone(monkeypatch):
-    """The drivers compile with hairjax.compiler_options() (512-bit vectors on CPU) unless told
-    otherwise. Expected values: the same driver compiled with XLA's defaults ({}); elementwise
-    code at another vector width may contract multiply-adds differently, so float32 values
-    agree to a few ulps (2e-6), float64 to 1e-13."""
+    """The drivers compile with hairjax.compiler_options() (512-bit vectors and XLA's own
+    reduction loops on CPU) unless told otherwise. Expected values: the same driver compiled
+    with XLA's defaults ({}). Elementwise code at another vector width may contract
+    multiply-adds differently, so float32 values agree to a few ulps (2e-6), float64 to
+    1e-13; the gradients are sums over the pairs in another order, so they agree to the
+    rounding of a 3000-term float32 sum (1e-5; float64 1e-12)."""
+    from hairjax import _compile
+
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    assert hairjax.compiler_options("cpu") == {"xla_cpu_prefer_vector_width": 512}
+    wide_ynn = {"xla_cpu_prefer_vector_width": 512, "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+    assert hairjax.compiler_options("cpu") == wide_ynn
     assert hairjax.compiler_options("gpu") == {}
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
-    assert hairjax.compiler_options("cpu") == {}  # the user's own XLA_FLAGS choice is kept
+    # the user's own XLA_FLAGS choice is kept
+    assert hairjax.compiler_options("cpu") == {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
     monkeypatch.delenv("XLA_FLAGS")
+    # an option this jaxlib does not know is left out rather than failing every compile
+    monkeypatch.setattr(_compile, "_CPU_OPTIONS", {**_compile._CPU_OPTIONS, "xla_cpu_no_such_option_for_hairjax": 1})
+    assert hairjax.compiler_options("cpu") == wide_ynn
+    monkeypatch.undo()
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
     wo, wi, h = _pairs(3000, seed=2)
-    for dtype, rtol in ((jnp.float32, 2e-6), (jnp.float64, 1e-13)):
+    loss = lambda q, a, b, c: hairjax.bcsdf(q, a, b, c).sum()  # noqa: E731
+    for dtype, rtol, grad_rtol in ((jnp.float32, 2e-6, 1e-5), (jnp.float64, 1e-13, 1e-12)):
         p = jax.tree.map(lambda x: jnp.asarray(x, dtype), PARAMS)
         args = (wo.astype(dtype), wi.astype(dtype), h.astype(dtype))
         wide = hairjax.chunked(hairjax.bcsdf, chunk=1024)(p, *args)
         plain = hairjax.chunked(hairjax.bcsdf, chunk=1024, compiler_options={})(p, *args)
         assert wide.dtype == plain.dtype == dtype
         np.testing.assert_allclose(wide, plain, rtol=rtol, atol=0)
+        _, g_wide = hairjax.chunked_value_and_grad(loss, p, *args, chunk=1024)
+        _, g_plain = hairjax.chunked_value_and_grad(loss, p, *args, chunk=1024, compiler_options={})
+        for a, b in zip(jax.tree.leaves(g_wide), jax.tree.leaves(g_plain)):
+            assert a.dtype == b.dtype == dtype
+            np.testing.assert_allclose(a, b, rtol=grad_rtol, atol=0)
     with pytest.raises(TypeError, match="compiler_options must be a dict"):
         hairjax.chunked(hairjax.bcsdf, compiler_options="wide")(PARAMS, wo, wi, h)
     with pytest.raises(TypeError, match="compiler_options must be a dict"):
