@@ -1,14 +1,14 @@
 """Large batches in cache-sized compiled calls (docs/performance.md).
 
-XLA on CPU writes a kernel's shared intermediates to memory (~21 arrays per evaluation for
+XLA on CPU writes a kernel's shared intermediates to memory (~25 arrays per evaluation for
 :func:`hairjax.bcsdf`, ~130 for its autodiff gradient). One call on 1e6 direction pairs makes
 those arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the
-call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^16 (gradient), each
-call's arrays stay in cache, and both cores still share every call (XLA runs independent
-fusions at the same time); measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster
-(docs/performance.md). A ``lax.map`` over chunks inside one program does not do this: XLA
-runs a loop body on one core. The calls are compiled with :func:`hairjax.compiler_options`
-(512-bit vectors on CPU) unless ``compiler_options`` says otherwise.
+call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^15 (gradient), each
+call's arrays stay in cache, and both cores still share every call (XLA splits each fusion
+in two); measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster (docs/performance.md). A
+``lax.map`` over chunks inside one program does not do this: XLA runs a loop body on one
+core. The calls are compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU,
+reductions kept in XLA) unless ``compiler_options`` says otherwise.
 
 These drivers are for eager use (outside ``jit``): they dispatch one compiled call per chunk.
 Inside your own ``jit`` or ``grad``, call the function directly.
@@ -22,10 +22,12 @@ import numpy as np
 
 from . import _compile
 
-# Sized so that one call's intermediates fit the 32 MB L3 cache: ~21 arrays per pair forward
-# (2^18 float32 pairs = 22 MB), ~130 for the gradient (2^16 pairs = 33 MB); halved for float64.
+# Sized so that one call's intermediates fit the 32 MB L3 cache: ~25 arrays per pair forward
+# (2^18 float32 pairs = 26 MB), ~130 for the autodiff gradient (2^15 pairs = 17 MB); halved for
+# float64. The closed-form adjoint (~50 arrays) measured 20-25 % faster at 2^15 than at 2^16,
+# autodiff 5-13 % slower (experiments/benchmarks/bench_gradient_chunks.py, 2026-12-18).
 FORWARD_CHUNK = 1 << 18
-GRADIENT_CHUNK = 1 << 16
+GRADIENT_CHUNK = 1 << 15
 
 
 def _default_chunk(float32_chunk, arrays):
@@ -117,7 +119,7 @@ def chunked_value_and_grad(loss, params, *arrays, chunk=None, compiler_options=N
     ``jnp.sum(w * (hairjax.bcsdf(p, wo, wi, h) - target) ** 2)`` with w and target among the
     arrays), so that the total is the sum over chunks. Returns ``(value, grad)`` as
     ``jax.value_and_grad(loss)(params, *arrays)`` would, with ``grad`` shaped like ``params``.
-    ``chunk=None``: 2^16 samples in float32, 2^15 in float64. ``compiler_options`` as for
+    ``chunk=None``: 2^15 samples in float32, 2^14 in float64. ``compiler_options`` as for
     :func:`chunked`.
     """
     _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)

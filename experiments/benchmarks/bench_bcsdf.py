@@ -41,7 +41,7 @@ ap.add_argument("--far-n", type=int, default=125_000,
                 "--far-n 1000000 for the full set)")
 ap.add_argument("--far-chunk", type=int, default=62_500, help="pairs per bcsdf_far call (memory bound)")
 ap.add_argument("--chunk", type=int, default=None, help="pairs per call for the hairjax.chunked forward row (default: the library's, 2^18 float32 / 2^17 float64)")
-ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^16 / 2^15)")
+ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^15 / 2^14)")
 ap.add_argument("--no-far", action="store_true")
 ap.add_argument("--no-numpy", action="store_true")
 ap.add_argument("--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts")
@@ -209,8 +209,8 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     t_d = best_time(lambda: run_d(params, wo_j, wi_j, h_j).block_until_ready(), reps)
     rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward, XLA default options", dtype, t_d / n * 1e9, tc_d))
     out["chunked, XLA defaults"] = (t_d / n, None)  # forward only
-    # The library's gradient chunk (2^16 float32) also suits the closed-form adjoint: at 2^18 it
-    # measured 1.7x slower per pair (docs/performance.md).
+    # The library's gradient chunk (2^15 float32) is the closed-form adjoint's best: 20-25 %
+    # faster than 2^16, ~2x faster than 2^18 (bench_gradient_chunks.py, docs/performance.md).
     grad_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_CHUNK, (wo_j,))
     vg = lambda: hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j, chunk=grad_chunk)  # noqa: E731
     t0 = time.perf_counter()
