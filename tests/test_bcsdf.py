@@ -116,6 +116,35 @@ def _angles(wo, wi):
     return so, co, si, ci, pi_ - po
 
 
+@pytest.mark.parametrize("dtype, tol", [(np.float32, 1e-5), (np.float64, 5e-14)])
+def test_directions_are_read_by_angle_not_length(dtype, tol):
+    """The validation accepts directions of length 1 +- 1e-3; their angles, and so S, must not
+    depend on that length. Expected values (closed form): sin^2 + cos^2 = 1 to rounding, the
+    angles of the unit direction, and S of the unit directions (relative ``tol``: a few ulps
+    of the angles, times the lobes' slopes; measured 2.6e-6 float32, 4.5e-15 float64). Reading
+    sin theta as the raw w.x, as before 2026-12-18, misses by up to the 1e-3 of the length."""
+    from hairjax._bcsdf import direction_angles
+
+    rng = np.random.default_rng(5)
+    wo = _direction(rng.uniform(-1.5, 1.5, 500), rng.uniform(-3, 3, 500))
+    wi = _direction(rng.uniform(-1.5, 1.5, 500), rng.uniform(-3, 3, 500))
+    h = rng.uniform(-1, 1, 500)
+    scale_o = 1.0 + rng.uniform(-9e-4, 9e-4, (500, 1))
+    scale_i = 1.0 + rng.uniform(-9e-4, 9e-4, (500, 1))
+    unit = [jnp.asarray(x, dtype) for x in (wo, wi, h)]
+    scaled = [jnp.asarray(wo * scale_o, dtype), jnp.asarray(wi * scale_i, dtype), unit[2]]
+    s, c, _ = direction_angles(scaled[0])
+    s1, c1, _ = direction_angles(unit[0])
+    np.testing.assert_allclose(s * s + c * c, 1.0, rtol=0, atol=4 * np.finfo(dtype).eps)
+    np.testing.assert_allclose(s, s1, rtol=0, atol=4 * np.finfo(dtype).eps)
+    np.testing.assert_allclose(c, c1, rtol=0, atol=4 * np.finfo(dtype).eps)
+    params = jax.tree.map(lambda x: jnp.asarray(x, dtype), hairjax.HairParams(1.55, [0.2, 0.4, 0.8], 0.3, 0.3, 0.035))
+    a = np.asarray(hairjax.bcsdf(params, *unit), np.float64)
+    b = np.asarray(hairjax.bcsdf(params, *scaled), np.float64)
+    # relative, with a floor well below the typical bracket value (~0.1)
+    assert float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-3))) < tol
+
+
 def test_marschner_roots_agree_with_reference_at_low_roughness():
     """Exact-root Marschner N_p equals the reference at beta_n = 0.01 for R and TT (no caustic),
     to 1e-3 relative, away from the lobe edges; the cubic approximation is visibly worse."""
