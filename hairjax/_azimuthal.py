@@ -107,6 +107,11 @@ class Azimuth(NamedTuple):
         return safe_atan2(self.im, self.re)
 
 
+def as_azimuth(phi) -> Azimuth:
+    """``phi`` as an :class:`Azimuth`: returned as is, or converted from the angle with cos and sin."""
+    return phi if isinstance(phi, Azimuth) else Azimuth(jnp.cos(phi), jnp.sin(phi))
+
+
 def lobe_offset(p: int, azimuth: Azimuth, sin_gamma_i, cos_gamma_i, sin_gamma_t, cos_gamma_t):
     """x_p = phi - Phi(p, h) wrapped to [-pi, pi], Phi = 2 p gamma_t - 2 gamma_i + p pi.
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from ._adjoint import value_and_param_vjp
 from ._attenuation import absorb, attenuation_from_factors, path_factors, path_geometry, residual_from_factors
-from ._azimuthal import DETECTORS, Azimuth, azimuthal_scale, detector as azimuthal_detector, lobe_offset
+from ._azimuthal import DETECTORS, Azimuth, as_azimuth, azimuthal_scale, detector as azimuthal_detector, lobe_offset
 from ._longitudinal import BESSEL_MODES, TILT_MULTIPLE, gaussian_mp, lobe_variance_factor, longitudinal_variance, mp, tilted  # noqa: F401 (re-exported)
 from ._params import HairParams, params_rules
 from ._projection import project
@@ -63,8 +63,7 @@ def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimu
     ``azimuth``: e^{i phi} as an :class:`Azimuth` (what :func:`relative_azimuth` gives), or the
     angle phi itself (converted with cos and sin).
     """
-    if not isinstance(azimuth, Azimuth):
-        azimuth = Azimuth(jnp.cos(azimuth), jnp.sin(azimuth))
+    azimuth = as_azimuth(azimuth)
     s = azimuthal_scale(params.beta_n)
     ray = project(h, sin_theta_o, cos_theta_o, params.eta)
     offsets = [lobe_offset(p, azimuth, h, ray.cos_gamma_i, ray.sin_gamma_t, ray.cos_gamma_t) for p in range(p_max)]
@@ -320,7 +319,8 @@ def far_quadrature(params, sin_o, cos_o, phi, *, p_max, detector, order, panels)
     h = jnp.asarray(np.sin(gamma), dtype)
     weight = jnp.asarray(weight, dtype)
     ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731 - add the node axis
-    phi = Azimuth(ex(phi.re), ex(phi.im)) if isinstance(phi, Azimuth) else ex(phi)
+    phi = as_azimuth(phi)
+    phi = Azimuth(ex(phi.re), ex(phi.im))
     terms = azimuthal_attenuated(params, ex(sin_o), ex(cos_o), phi, h, p_max=p_max, detector=detector)
     return [jnp.einsum("...kc,k->...c", t, weight) for t in terms]
 

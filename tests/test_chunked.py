@@ -84,10 +84,9 @@ def test_compiler_options_are_per_kernel_and_leave_values_alone(monkeypatch):
     assert hairjax.compiler_options("cpu") == {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
     monkeypatch.delenv("XLA_FLAGS")
     # an option this jaxlib does not know is left out rather than failing every compile
-    monkeypatch.setattr(_compile, "_CPU_OPTIONS", {**_compile._CPU_OPTIONS, "xla_cpu_no_such_option_for_hairjax": 1})
-    assert hairjax.compiler_options("cpu") == wide_ynn
-    monkeypatch.undo()
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    with monkeypatch.context() as m:
+        m.setattr(_compile, "_CPU_OPTIONS", {**_compile._CPU_OPTIONS, "xla_cpu_no_such_option_for_hairjax": 1})
+        assert hairjax.compiler_options("cpu") == wide_ynn
     wo, wi, h = _pairs(3000, seed=2)
     loss = lambda q, a, b, c: hairjax.bcsdf(q, a, b, c).sum()  # noqa: E731
     for dtype, rtol, grad_rtol in ((jnp.float32, 2e-6, 1e-5), (jnp.float64, 1e-13, 1e-12)):
