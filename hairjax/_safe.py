@@ -21,16 +21,33 @@ TWO_PI = 2.0 * PI
 _TAN_PI_8 = 0.41421356237309503  # tan(pi/8): the reduced argument of atan lies in [-tan(pi/8), tan(pi/8)]
 
 
+# Both functions below end in their expensive operation (sqrt, divide). XLA on CPU writes an
+# expensive result that several kernels use to memory once, and copies cheap operations such
+# as a select into every kernel that uses them. A select after the sqrt or divide would make
+# each of those kernels read the operands of the select as well: measured in the near-field
+# forward, 142 -> 132 array reads and writes per evaluation, 7-9 % faster
+# (docs/performance.md).
+
+
+@jax.custom_jvp
 def safe_sqrt(x):
     """sqrt(max(x, 0)) with a finite (zero) derivative at and below 0."""
+    return jnp.sqrt(jnp.maximum(x, 0.0))
+
+
+@safe_sqrt.defjvp
+def _safe_sqrt_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = safe_sqrt(x)
     positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+    # d sqrt(x) = dx / (2 sqrt(x)) for x > 0, and 0 at and below 0 (module doc).
+    return y, jnp.where(positive, 0.5 / jnp.where(positive, y, 1.0), 0.0) * dx
 
 
 def safe_div(a, b):
-    """a / b, and 0 where b == 0 (with finite gradients there)."""
+    """a / b, and 0 where b == 0 (with finite gradients there): (a or 0) / (b or 1)."""
     nonzero = b != 0
-    return jnp.where(nonzero, a / jnp.where(nonzero, b, 1.0), 0.0)
+    return jnp.where(nonzero, a, 0.0) / jnp.where(nonzero, b, 1.0)
 
 
 @functools.lru_cache(maxsize=None)

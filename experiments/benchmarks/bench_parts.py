@@ -2,8 +2,9 @@
 
 Run: python experiments/benchmarks/bench_parts.py   (float32, 1e6 elements, min of 5)
 Prints ns per element for jnp.arctan2 vs hairjax's polynomial atan2 and other primitives,
-then the near-field kernel with 1 vs 3 channels and with / without input validation, and the
-number of N-element arrays XLA writes in the forward and gradient programs.
+then the near-field kernel with 1 vs 3 channels and with / without input validation, the
+number of N-element arrays XLA writes in the forward and gradient programs, and the memory
+traffic between the forward's fusions with what one array access costs here.
 """
 
 import re
@@ -17,6 +18,7 @@ from jax.scipy.special import i0e
 import hairjax
 from hairjax import _bcsdf as B
 from hairjax._attenuation import PathGeometry
+from hairjax._chunked import FORWARD_CHUNK
 from hairjax._safe import atan2
 
 N = 1_000_000
@@ -37,6 +39,81 @@ def materialised_arrays(fn, *args):
     """How many arrays of N elements the compiled program holds (inputs and output included)."""
     text = jax.jit(fn).lower(*args).compile().as_text().split("ENTRY")[1]
     return len(re.findall(r"= f32\[%d[,\]]" % N, text))
+
+
+def _elements(shape_text, n):
+    """Elements per sample of the arrays in an HLO shape (a tuple or one array) with leading axis n."""
+    total = 0
+    for dims in re.findall(r"\w+\[([\d,]*)\]", shape_text):
+        d = [int(x) for x in dims.split(",") if x]
+        if d and d[0] == n:
+            total += int(np.prod(d[1:], dtype=np.int64))
+    return total
+
+
+def fusion_traffic(compiled, n):
+    """(fusions, writes, reads) of the entry computation, in float elements per sample.
+
+    Each fusion of XLA's CPU backend is one loop that reads its operands from memory and
+    writes its result; an (n, 3) operand counts 3 (its cache lines are read whole).
+    """
+    entry = compiled.as_text().split("ENTRY", 1)[1]
+    size, fusions, writes, reads = {}, 0, 0, 0
+    pattern = r"\s*(?:ROOT )?%([\w.\-]+) = (\(.*?\)|\w+\[[\d,]*\](?:\{[\d,]*\})?) ([\w\-]+)\((.*?)\)"
+    for line in entry.splitlines():
+        m = re.match(pattern, line)
+        if not m:
+            continue
+        name, shape, op, operands = m.groups()
+        size[name] = _elements(shape, n)
+        if op != "fusion":
+            continue
+        w, r = size[name], sum(size.get(o, 0) for o in re.findall(r"%([\w.\-]+)", operands))
+        if w or r:
+            fusions, writes, reads = fusions + 1, writes + w, reads + r
+    return fusions, writes, reads
+
+
+def best_per_call(f, args, reps):
+    best = np.inf
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def memory_traffic(p, wo, wi, h):
+    """The forward's traffic between fusions against what one array access costs (docs/performance.md)."""
+    n = FORWARD_CHUNK
+    options = hairjax.compiler_options()
+    a = [q[:n] for q in (wo, wi, h)]
+    fwd = jax.jit(hairjax.bcsdf, compiler_options=options).lower(p, *a).compile()
+    fusions, writes, reads = fusion_traffic(fwd, n)
+    # One array access: streaming loops at the same size, y = 2x + 1 (2 accesses per element)
+    # and y = ab + cd (5), each minus the cost of a call on 256 elements (dispatch, fork-join).
+    x = [jnp.asarray(np.random.default_rng(k).uniform(0.5, 2.0, n), jnp.float32) for k in range(4)]
+    one = jax.jit(lambda u: u * 2.0 + 1.0, compiler_options=options)
+    four = jax.jit(lambda u, v, s, t: u * v + s * t, compiler_options=options)
+    cost = []
+    for f, args, accesses in ((one, x[:1], 2), (four, x, 5)):
+        jax.block_until_ready(f(*args))
+        small = best_per_call(f, [u[:256] for u in args], 20)
+        cost.append((best_per_call(f, args, 20) - small) / (n * accesses) * 1e9)
+    jax.block_until_ready(fwd(p, *a))
+    call = best_per_call(fwd, [p, *a], 7)
+    a256 = [p, *(q[:256] for q in a)]
+    tiny = jax.jit(hairjax.bcsdf, compiler_options=options).lower(*a256).compile()
+    jax.block_until_ready(tiny(*a256))
+    fixed = best_per_call(tiny, a256, 20)
+    lo, hi = min(cost), max(cost)
+    print(f"memory traffic of the forward in calls of {n} pairs (float32, {hairjax.compiler_options()}):")
+    print(f"  fusions over per-pair arrays     {fusions:5d}")
+    print(f"  array accesses per pair          {writes + reads:5d}  ({writes} written, {reads} read)")
+    print(f"  one array access (streaming)     {lo:7.3f}-{hi:.3f} ns per element")
+    print(f"  => traffic alone                 {(writes + reads) * lo:7.1f}-{(writes + reads) * hi:.1f} ns per pair")
+    print(f"  forward, measured                {call / n * 1e9:7.1f} ns per pair ({call * 1e3:.2f} ms per call)")
+    print(f"  of which a call's fixed cost     {fixed / n * 1e9:7.1f} ns per pair ({fixed * 1e6:.0f} us per call, 256 pairs)")
 
 
 def unit(rng):
@@ -108,6 +185,7 @@ def main():
     for name, fn in (("forward", hairjax.bcsdf), ("gradient w.r.t. all parameters", grad),
                      ("  the same, gradient='closed'", closed), ("  bcsdf_value_and_grad", hairjax.bcsdf_value_and_grad)):
         print(f"  {name:32s} {materialised_arrays(fn, p3, wo, wi, h):5d}")
+    memory_traffic(p3, wo, wi, h)
 
 
 if __name__ == "__main__":
