@@ -16,6 +16,7 @@ The paths p >= p_max sum as a geometric series in F T (closed form in
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ._fresnel import fresnel_projected
@@ -55,7 +56,11 @@ def absorb(geometry: PathGeometry, sigma_a, *, channel_axis: bool = False) -> Pa
     if channel_axis:
         f, one_minus_f, length = f[..., None], one_minus_f[..., None], length[..., None]
     x = sigma_a * length
-    return PathFactors(f, one_minus_f, jnp.exp(-x), -jnp.expm1(-x))
+    # The barrier keeps XLA's algebraic simplifier from rewriting the powers T^p of the lobes as
+    # exp(-p x), one more exp per power (T^2 and T^3: 2 of the forward's 13 exp ops; its
+    # channel stage evaluates each 3 times). It is removed before fusion and changes no value.
+    t = jax.lax.optimization_barrier(jnp.exp(-x))
+    return PathFactors(f, one_minus_f, t, -jnp.expm1(-x))
 
 
 def path_factors(h, sin_theta, cos_theta, eta, sigma_a, *, channel_axis: bool = False) -> PathFactors:
