@@ -57,8 +57,8 @@ def absorb(geometry: PathGeometry, sigma_a, *, channel_axis: bool = False) -> Pa
         f, one_minus_f, length = f[..., None], one_minus_f[..., None], length[..., None]
     x = sigma_a * length
     # The barrier keeps XLA's algebraic simplifier from rewriting the powers T^p of the lobes as
-    # exp(-p x), one more exp per power (T^2 and T^3: 2 of the forward's 13 exp ops; its
-    # channel stage evaluates each 3 times). It is removed before fusion and changes no value.
+    # exp(-p x), one more exp per power (T^2, T^3: 2 of the forward's 13 exp ops, each run per
+    # channel). XLA drops it before fusion; values move by rounding only (T*T against exp(-2x)).
     t = jax.lax.optimization_barrier(jnp.exp(-x))
     return PathFactors(f, one_minus_f, t, -jnp.expm1(-x))
 
