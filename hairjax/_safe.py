@@ -25,7 +25,7 @@ _TAN_PI_8 = 0.41421356237309503  # tan(pi/8): the reduced argument of atan lies 
 # expensive result that several kernels use to memory once, and copies cheap operations such
 # as a select into every kernel that uses them. A select after the sqrt or divide would make
 # each of those kernels read the operands of the select as well: measured in the near-field
-# forward, 142 -> 132 array reads and writes per evaluation, 7-9 % faster
+# forward, 142 -> 132 array reads and writes per evaluation, 5-7 % faster
 # (docs/performance.md).
 
 
