@@ -1,9 +1,10 @@
 """Domain-safe elementary functions.
 
 ``jnp.where`` evaluates both branches, so a NaN or Inf in the branch that is not selected
-still reaches the gradient (PHYSICS.md section 5, item 7). Every function here uses the
-double-``where`` pattern: the argument of the dangerous operation is itself replaced by a
-harmless value wherever the result is not used.
+still reaches the gradient (PHYSICS.md section 5, item 7). Every function here keeps the
+dangerous operation away from its singular point: its argument is itself replaced by a
+harmless value wherever the result is not used (``safe_div``, the atan2 forms), or the
+derivative is written out (``safe_sqrt``'s custom JVP).
 
 Convention at points where the true derivative is infinite (``sqrt`` at 0, ``asin`` at
 +-1): the derivative returned is 0, i.e. the derivative of the constant continuation of the

@@ -187,3 +187,35 @@ def test_invalid_inputs_name_the_argument():
     # Under jit too: the check is a run-time value check, not a trace-time one.
     with pytest.raises(Exception, match="sigma_a must be"):
         jax.jit(lambda s: hairjax.attenuation(1, 0.1, 0.1, 1.5, s))(jnp.array(-1.0))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_safe_sqrt_and_safe_div_values_and_derivatives(dtype):
+    """Expected values from the definitions in hairjax/_safe.py and docs/conventions.md:
+    safe_sqrt(x) = sqrt(max(x, 0)) with derivative 1 / (2 sqrt x) above 0 and 0 at and below
+    0; safe_div(a, b) = a / b, and 0 with zero derivatives where b == 0. Both end in their
+    sqrt or divide (for XLA's fusion, docs/performance.md): first and second derivatives
+    stay finite in forward and reverse mode, and values are those of NumPy."""
+    from hairjax._safe import safe_div, safe_sqrt
+
+    x = jnp.asarray([-2.0, -1e-30, 0.0, 1e-30, 0.25, 4.0], dtype)
+    np.testing.assert_array_equal(np.asarray(safe_sqrt(x)), np.sqrt(np.maximum(np.asarray(x), 0.0)))
+    d = jax.vmap(jax.grad(safe_sqrt))(x)
+    xs = np.asarray(x, np.float64)
+    expected = np.where(xs > 0, 0.5 / np.sqrt(np.where(xs > 0, xs, 1.0)), 0.0)
+    np.testing.assert_allclose(np.asarray(d, np.float64), expected, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.jacfwd(safe_sqrt))(x), np.float64), expected, rtol=1e-6)
+    # Second derivative: -1 / (4 x^1.5) above 0 (it overflows float32 below x ~ 1e-25, as the
+    # true value does), 0 at and below 0.
+    x2 = x[jnp.asarray([0, 1, 2, 4, 5])]
+    d2 = jax.vmap(jax.grad(jax.grad(safe_sqrt)))(x2)
+    np.testing.assert_allclose(np.asarray(d2, np.float64), [0.0, 0.0, 0.0, -0.25 * 0.25**-1.5, -0.25 * 4.0**-1.5], rtol=1e-6)
+
+    a = jnp.asarray([3.0, -2.0, 5.0], dtype)
+    b = jnp.asarray([2.0, 0.0, -4.0], dtype)
+    np.testing.assert_allclose(np.asarray(safe_div(a, b)), [1.5, 0.0, -1.25])
+    da, db = jax.vmap(jax.grad(safe_div, argnums=(0, 1)))(a, b)
+    np.testing.assert_allclose(np.asarray(da), [0.5, 0.0, -0.25])
+    np.testing.assert_allclose(np.asarray(db), [-0.75, 0.0, -5.0 / 16.0])
+    h = jax.vmap(jax.hessian(safe_div, argnums=(0, 1)))(a, b)
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(h))
