@@ -107,7 +107,7 @@ def memory_traffic(p, wo, wi, h):
     jax.block_until_ready(tiny(*a256))
     fixed = best_per_call(tiny, a256, 20)
     lo, hi = min(cost), max(cost)
-    print(f"memory traffic of the forward in calls of {n} pairs (float32, {hairjax.compiler_options()}):")
+    print(f"memory traffic of the forward in calls of {n} pairs (float32, {options}):")
     print(f"  fusions over per-pair arrays     {fusions:5d}")
     print(f"  array accesses per pair          {writes + reads:5d}  ({writes} written, {reads} read)")
     print(f"  one array access (streaming)     {lo:7.3f}-{hi:.3f} ns per element")
