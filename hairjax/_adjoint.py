@@ -46,11 +46,6 @@ def _sum_to(x, shape):
     return jnp.sum(x, axis=axes, keepdims=True) if axes else x
 
 
-def _channel_sum(x):
-    """Sum over the (short, static) channel axis written out: elementwise, so XLA fuses it."""
-    return sum(x[..., c] for c in range(x.shape[-1]))
-
-
 def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, g, *, p_max: int, residual: bool):
     """S (..., C) and d/dparams sum(g S) as a :class:`HairParams`, for unvalidated angles.
 
@@ -97,38 +92,52 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
         dn_s.append(n_p * d_log_s * d_s)
         dn_x.append(n_p * d_log_x)
 
-    # Channel stage: S = sum_p W_p A_p, and dS / d(F, 1 - F, x = sigma_a l).
-    pf = absorb(geo, sigma_a, channel_axis=True)
-    lobes = [(m[p] * n[p], attenuation_partials(p, pf)) for p in range(p_max)]
-    if residual:
-        lobes.append((m[p_max] * (1.0 / (2.0 * PI)), residual_partials(p_max, pf)))
-    ex = lambda a: a[..., None]  # noqa: E731 - per-sample value onto the channel axis
-    value = sum(ex(w) * a.value for w, a in lobes)
-    ds_f = sum(ex(w) * a.d_f for w, a in lobes)
-    ds_one_minus_f = sum(ex(w) * a.d_one_minus_f for w, a in lobes)
-    ds_x = pf.t * sum(ex(w) * (a.d_one_minus_t - a.d_t) for w, a in lobes)  # dT/dx = -T, d(1-T)/dx = T
+    # Channel stage, one channel at a time on per-sample arrays: S_c = sum_p W_p A_p(T_c), and
+    # the channel sums of g_c dS_c / d(F, 1 - F, x = sigma_c l) that the chain rule needs.
+    # Written per channel rather than on (..., C) arrays, XLA on CPU fuses each channel's
+    # partials into the kernels that contract them, where an (..., C) kernel takes in no
+    # expensive per-sample producer: array accesses per pair at 2^15 pairs (float32) 407 -> 339
+    # (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp gradient), 3-9 % faster
+    # (docs/performance.md).
+    w = [m[p] * n[p] for p in range(p_max)] + ([m[p_max] * (1.0 / (2.0 * PI))] if residual else [])
+    channels = jnp.shape(sigma_a)[-1]
+    shape = jnp.broadcast_shapes(jnp.shape(w[0]), jnp.shape(sigma_a)[:-1])
+    g = jnp.broadcast_to(g, shape + (channels,))
+    values, c_sigma = [], []
+    g_w = [0.0] * len(w)  # sum_c g_c A_p,c: the cotangent of W_p
+    g_f = g_one_minus_f = g_length = 0.0  # sum_c g_c dS_c/dF, dS_c/d(1 - F), dS_c/dl
+    for c in range(channels):
+        sigma_c, g_c = sigma_a[..., c], g[..., c]
+        pf = absorb(geo, sigma_c)
+        parts = [attenuation_partials(p, pf) for p in range(p_max)] + ([residual_partials(p_max, pf)] if residual else [])
+        values.append(sum(w_p * a.value for w_p, a in zip(w, parts)))
+        g_w = [acc + g_c * a.value for acc, a in zip(g_w, parts)]
+        g_f = g_f + g_c * sum(w_p * a.d_f for w_p, a in zip(w, parts))
+        g_one_minus_f = g_one_minus_f + g_c * sum(w_p * a.d_one_minus_f for w_p, a in zip(w, parts))
+        ds_x = pf.t * sum(w_p * (a.d_one_minus_t - a.d_t) for w_p, a in zip(w, parts))  # dT/dx = -T, d(1-T)/dx = T
+        g_length = g_length + g_c * sigma_c * ds_x
+        c_sigma.append(g_c * geo.length * ds_x)
+    value = jnp.stack(values, -1)
 
-    # Contract with g over the channels, then chain each per-sample partial to its parameter.
-    g = jnp.broadcast_to(g, value.shape)
-    g_w = [_channel_sum(g * a.value) for _, a in lobes]
-    c_eta = _channel_sum(g * ds_f) * d_geo.f + _channel_sum(g * ds_one_minus_f) * d_geo.one_minus_f
-    c_eta = c_eta + _channel_sum(g * sigma_a * ds_x) * d_geo.length
+    # Chain each per-sample partial to its parameter.
+    c_eta = g_f * d_geo.f + g_one_minus_f * d_geo.one_minus_f + g_length * d_geo.length
     for p in range(1, p_max):  # dPhi_p / d eta = 2 p d gamma_t; N_p depends on phi - Phi_p
         c_eta = c_eta - g_w[p] * m[p] * dn_x[p] * (2.0 * p) * d_gamma_t
     weight_n = n + [1.0 / (2.0 * PI)]  # dW/dM: N_p, or 1 / (2 pi) for the residual
-    c_beta_m = sum(g_w[p] * weight_n[p] * dm_beta_m[p] for p in range(len(lobes)))
+    c_beta_m = sum(g_w[p] * weight_n[p] * dm_beta_m[p] for p in range(len(w)))
     c_alpha = sum(g_w[p] * n[p] * dm_alpha[p] for p in range(p_max) if dm_alpha[p] is not None)
     c_beta_n = sum(g_w[p] * m[p] * dn_s[p] for p in range(p_max))
-    c_sigma = g * ex(geo.length) * ds_x
 
     scalars = (params.eta, params.beta_m, params.beta_n, params.alpha)
-    contributions = [jnp.broadcast_to(c, c_eta.shape) for c in (c_eta, c_beta_m, c_beta_n, c_alpha)]
-    if all(jnp.ndim(x) == 0 for x in scalars):
-        # One reduction for the four scalar parameters: separate ones let XLA recompute the
-        # shared per-sample terms once per parameter (docs/performance.md).
-        total = jnp.sum(jnp.stack(contributions, -1).reshape(-1, 4), axis=0)
+    contributions = [jnp.broadcast_to(c, shape) for c in (c_eta, c_beta_m, c_beta_n, c_alpha)]
+    c_sigma = [jnp.broadcast_to(c, shape) for c in c_sigma]
+    if all(jnp.ndim(x) == 0 for x in scalars) and jnp.ndim(sigma_a) == 1:
+        # One reduction for every parameter: separate ones let XLA recompute the shared
+        # per-sample terms once per parameter (docs/performance.md).
+        total = jnp.sum(jnp.stack(contributions + c_sigma, -1).reshape(-1, 4 + channels), axis=0)
         grads = [total[k].astype(jnp.result_type(x)) for k, x in enumerate(scalars)]
+        g_sigma = total[4:].astype(jnp.result_type(sigma_a))
     else:
         grads = [_sum_to(c, jnp.shape(x)) for c, x in zip(contributions, scalars)]
-    g_sigma = _sum_to(c_sigma, jnp.shape(sigma_a))
+        g_sigma = _sum_to(jnp.stack(c_sigma, -1), jnp.shape(sigma_a))
     return value, HairParams(grads[0], g_sigma, grads[1], grads[2], grads[3])
