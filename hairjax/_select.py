@@ -18,13 +18,15 @@ Gaussian M_p / detector: none of them is a candidate.
 Error: max over channels, probe pairs and parameter samples of
 |f - f_ref| / max(|f_ref|, floor), floor = 1e-3 by default (about 1 % of the uniform bracket
 1 / (4 pi)), the measure used by ``docs/stability.md``. The search ranks candidates by a cost
-model, evaluates errors (unjitted, on a small probe set) from the cheapest up, and times the
-cheapest few that pass with ``jit`` on ``time_pairs`` pairs; the fastest measured wins.
+model, evaluates errors (one jitted program per candidate, on a small probe set) from the
+cheapest up, and times the cheapest few that pass with ``jit`` on ``time_pairs`` pairs; the
+fastest measured wins.
 Far field: the search starts at the lowest quadrature order at which the most faithful
 variant (p_max 3 + residual, exact Bessel, float64) passes, and a failing candidate is
 rejected at its first parameter sample over the target (the range's corners come first).
 """
 
+import functools
 import math
 import time
 from typing import NamedTuple, Optional
@@ -104,12 +106,32 @@ def candidates(field: str):
     return sorted(out, key=_proxy_cost)
 
 
+@functools.lru_cache(maxsize=64)
+def _compiled(config: ModelConfig):
+    """``config`` as one jitted program (compiled once per configuration and input shape).
+
+    The search evaluates each candidate on a few parameter samples: op-by-op (eager) dispatch
+    compiles every primitive of the far-field quadrature anew for each order and precision,
+    2.4-5.8 s per candidate on a 2-core VM against 0.8-1.0 s for the whole program under
+    ``jit``, which JAX's persistent compilation cache can also keep.
+    """
+    return jax.jit(lambda params, wo, wi, h: config(params, wo, wi, h))
+
+
+@functools.lru_cache(maxsize=2)
+def _reference_program(field):
+    def reference(params, wo, wi, h):
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
+        wo, wi = jnp.asarray(wo, jnp.float64), jnp.asarray(wi, jnp.float64)
+        if field == "near":
+            return bcsdf(params, wo, wi, jnp.asarray(h, jnp.float64), p_max=REFERENCE_P_MAX)
+        return bcsdf_far(params, wo, wi, p_max=REFERENCE_P_MAX, azimuthal="reference")
+
+    return jax.jit(reference)
+
+
 def _reference(field, params, wo, wi, h):
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
-    wo, wi = jnp.asarray(wo, jnp.float64), jnp.asarray(wi, jnp.float64)
-    if field == "near":
-        return bcsdf(params, wo, wi, jnp.asarray(h, jnp.float64), p_max=REFERENCE_P_MAX)
-    return bcsdf_far(params, wo, wi, p_max=REFERENCE_P_MAX, azimuthal="reference")
+    return _reference_program(field)(params, wo, wi, h)
 
 
 def probe_pairs(n: int, seed: int = 0):
@@ -192,11 +214,11 @@ def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor
         return float(np.max(np.where(np.isfinite(v), e, np.inf)))
 
     if config.field == "near":
-        return error(np.asarray(config(_stack(params_list), wo[None], wi[None], h[None]), np.float64), ref)
+        return error(np.asarray(_compiled(config)(_stack(params_list), wo[None], wi[None], h[None]), np.float64), ref)
     # The far field's node axis does not broadcast against batched parameters: loop.
     worst = 0.0
     for p, r in zip(params_list, ref):
-        worst = max(worst, error(np.asarray(config(p, wo, wi, h), np.float64), r))
+        worst = max(worst, error(np.asarray(_compiled(config)(p, wo, wi, h), np.float64), r))
         if stop_above is not None and worst > stop_above:
             break
     return worst
@@ -293,7 +315,7 @@ def select_model(
         # The quadrature order sets the far field's error floor (aliasing of narrow lobes): an
         # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
         # is not searched with cruder variants, whose lobe errors come on top. This skips
-        # ~90 % of the candidates, each one eager far-field call or more.
+        # ~90 % of the candidates, each one far-field compile and call or more.
         floor_order = None
         for order in FAR_ORDERS:
             faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, "float64")
