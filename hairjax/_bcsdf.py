@@ -112,8 +112,8 @@ def lobe_sum(params: HairParams, m_lobes, n_lobes, geometry, residual: bool):
     return total
 
 
-def direction_angles(w):
-    """sin(theta), cos(theta), phi of directions in pbrt's frame (sin theta = w.x / |w|, phi = atan2(w.z, w.y)).
+def direction_inclination(w):
+    """sin(theta), cos(theta) and |w| of directions in pbrt's frame (sin theta = w.x / |w|).
 
     cos(theta) = sqrt(w.y^2 + w.z^2) / |w| rather than sqrt(1 - sin^2): the latter loses all
     but a few bits near grazing in float32 (2 % error in cos at theta = 89.9 deg). Dividing
@@ -121,19 +121,26 @@ def direction_angles(w):
     (unit to 1e-3). It is also what makes sin and cos contiguous arrays: XLA on CPU writes a
     divide with several consumers to memory once, where a bare w.x would be re-read from
     the (..., 3) input, strided, by every fusion that needs sin theta (~10 % of the forward;
-    docs/performance.md).
+    docs/performance.md). |w| (a sqrt, written once) is what the unit-length rule reads.
     """
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     rho2 = y * y + z * z
     norm = safe_sqrt(x * x + rho2)
-    norm = jnp.where(norm > 0, norm, 1.0)
-    sin_theta = jnp.clip(x / norm, -1.0, 1.0)
-    cos_theta = jnp.minimum(safe_sqrt(rho2) / norm, 1.0)
+    safe_norm = jnp.where(norm > 0, norm, 1.0)
+    sin_theta = jnp.clip(x / safe_norm, -1.0, 1.0)
+    cos_theta = jnp.minimum(safe_sqrt(rho2) / safe_norm, 1.0)
     # Below eps^2 the direction is along the axis to working precision: take cos = 0 exactly,
     # so that derivatives like 1 / cos^2 (at eta = 1) cannot overflow (float32).
     tiny = jnp.finfo(jnp.result_type(cos_theta)).eps ** 2
     cos_theta = jnp.where(cos_theta > tiny, cos_theta, 0.0)
-    return sin_theta, cos_theta, safe_atan2(z, y)
+    return sin_theta, cos_theta, norm
+
+
+def direction_angles(w):
+    """sin(theta), cos(theta), phi of directions in pbrt's frame (:func:`direction_inclination`,
+    phi = atan2(w.z, w.y))."""
+    sin_theta, cos_theta, _ = direction_inclination(w)
+    return sin_theta, cos_theta, safe_atan2(w[..., 2], w[..., 1])
 
 
 def relative_azimuth(wo, wi) -> Azimuth:
@@ -155,12 +162,14 @@ def relative_azimuth(wo, wi) -> Azimuth:
 def _prepare(params, wo, wi, h=None):
     """Angles of both directions, and the validation rules of every input (applied to the result)."""
     wo, wi = jnp.asarray(wo), jnp.asarray(wi)
-    rules = params_rules(params) + [direction_rule(wo, "wo"), direction_rule(wi, "wi")]
+    sin_o, cos_o, norm_o = direction_inclination(wo)
+    sin_i, cos_i, norm_i = direction_inclination(wi)
+    # The unit-length rules read |w| from the decode rather than wo and wi again (3 fewer
+    # array reads per direction in the forward's validation kernel; docs/performance.md).
+    rules = params_rules(params) + [direction_rule(wo, "wo", norm_o), direction_rule(wi, "wi", norm_i)]
     if h is not None:
         h = jnp.asarray(h)
         rules.append(h_rule(h))
-    sin_o, cos_o, _ = direction_angles(wo)
-    sin_i, cos_i, _ = direction_angles(wi)
     return rules, sin_o, cos_o, sin_i, cos_i, relative_azimuth(wo, wi)
 
 

@@ -15,6 +15,7 @@ output ~10 ns (docs/performance.md).
 from typing import Callable, NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -84,12 +85,21 @@ beta_rule = range_rule(BETA)
 finite_rule = range_rule(FINITE)
 
 
-def direction_rule(w, name):
-    """A direction: finite, last axis of length 3, unit length to 1e-3 (|w|^2 to 2e-3)."""
+def direction_rule(w, name, norm=None):
+    """A direction: finite, last axis of length 3, unit length to 1e-3 (|w|^2 to 2e-3).
+
+    ``norm``: |w| if the caller has it already (a NaN or Inf in w makes it NaN or Inf, which
+    the rule rejects as it would w itself).
+    """
     if w.ndim < 1 or w.shape[-1] != 3:
         raise ValueError(f"{name} must have a trailing axis of length 3, got shape {w.shape}")
-    # Written out rather than jnp.sum: a reduction would be its own kernel and array.
-    norm2 = w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1] + w[..., 2] * w[..., 2]
+    if norm is not None:
+        # The barrier keeps XLA's simplifier from turning sqrt(s)^2 back into s, which would
+        # re-read w (the point of passing |w|).
+        norm = jax.lax.optimization_barrier(norm)
+        norm2 = norm * norm
+    else:  # written out rather than jnp.sum: a reduction would be its own kernel and array
+        norm2 = w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1] + w[..., 2] * w[..., 2]
     return ~(jnp.abs(norm2 - 1.0) <= 2e-3), _message(name, "a finite unit vector (|w| = 1 to 1e-3)")
 
 
@@ -147,11 +157,14 @@ def checked(out, rules):
     by_shape = {}
     for k, (bad, _) in enumerate(rules):
         by_shape.setdefault(jnp.shape(bad), []).append((k, bad))
+    # int8 codes: the per-sample code array is written and read back by the reduction, a
+    # quarter of the bytes of int32 (rules number far fewer than 127).
+    code_dtype = jnp.int8 if count < 127 else jnp.int32
     firsts = []
     for items in by_shape.values():
-        code = count
+        code = jnp.asarray(count, code_dtype)
         for k, bad in reversed(items):
-            code = jnp.where(bad, k, code)
+            code = jnp.where(bad, jnp.asarray(k, code_dtype), code)
         firsts.append(jnp.min(code))
     first = jnp.min(jnp.stack(firsts))
     return eqx.branched_error_if(out, first < count, jnp.minimum(first, count - 1), [m for _, m in rules])

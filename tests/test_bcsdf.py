@@ -327,6 +327,23 @@ def test_new_parameter_values_do_not_recompile():
     assert f._cache_size() == n
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_direction_rule_reads_the_decoded_length(dtype):
+    """The unit-length rule of wo and wi reads |w| from the direction decode (docs/performance.md).
+    Expected, from the documented rule (|w|^2 within 2e-3 of 1): lengths 1 +- 0.9e-3 pass,
+    1 +- 1.1e-3, 0, NaN and Inf components fail with a message naming the argument."""
+    wo, wi = _direction(0.3, 0.0).astype(dtype), _direction(-0.3, 2.0).astype(dtype)
+    params = jax.tree.map(lambda x: jnp.asarray(x, dtype), hairjax.HairParams())
+    for scale in (1.0 - 0.9e-3, 1.0 + 0.9e-3):
+        assert np.all(np.isfinite(np.asarray(hairjax.bcsdf(params, wo * scale, wi, 0.0))))
+    bad = [wo * (1.0 - 1.1e-3), wo * (1.0 + 1.1e-3), 0.0 * wo, np.array([np.nan, 0.0, 1.0], dtype), np.array([0.0, np.inf, 0.0], dtype)]
+    for w in bad:
+        with pytest.raises(Exception, match="wo must be a finite unit vector"):
+            hairjax.bcsdf(params, w, wi, 0.0)
+        with pytest.raises(Exception, match="wi must be a finite unit vector"):
+            hairjax.bcsdf_value_and_grad(params, wo, w, 0.0)
+
+
 def test_invalid_parameters_name_the_field():
     wo, wi = jnp.asarray(_direction(0.3, 0.0)), jnp.asarray(_direction(-0.3, 2.0))
     bad = {
