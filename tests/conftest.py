@@ -1,5 +1,7 @@
-"""Test configuration: float64 available (tests pick their dtype explicitly), a persistent
-compilation cache so repeated CI runs skip XLA compiles."""
+"""Test configuration: float64 available (tests pick their dtype explicitly), and JAX's
+persistent compilation cache. The cache holds only programs without hairjax's run-time
+checks: jax does not store programs with host callbacks, and equinox's ``error_if`` is one
+(docs/performance.md), so most of the suite's compile time is paid in every run."""
 
 import os
 
