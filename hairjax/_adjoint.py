@@ -97,8 +97,8 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     # Written per channel rather than on (..., C) arrays, XLA on CPU fuses each channel's
     # partials into the kernels that contract them, where an (..., C) kernel takes in no
     # expensive per-sample producer: array accesses per pair at 2^15 pairs (float32) 407 -> 339
-    # (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp gradient), 3-9 % faster
-    # (docs/performance.md).
+    # (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp gradient); 3-10 % faster in
+    # most interleaved rounds (docs/performance.md).
     w = [m[p] * n[p] for p in range(p_max)] + ([m[p_max] * (1.0 / (2.0 * PI))] if residual else [])
     channels = jnp.shape(sigma_a)[-1]
     shape = jnp.broadcast_shapes(jnp.shape(w[0]), jnp.shape(sigma_a)[:-1])

@@ -113,7 +113,7 @@ def _compiled(config: ModelConfig):
     The search evaluates each candidate on a few parameter samples: op-by-op (eager) dispatch
     compiles every primitive of the far-field quadrature anew for each order and precision,
     2.4-5.8 s per candidate on a 2-core VM against 0.8-1.0 s for the whole program under
-    ``jit``, which JAX's persistent compilation cache can also keep.
+    ``jit`` (docs/performance.md).
     """
     return jax.jit(lambda params, wo, wi, h: config(params, wo, wi, h))
 
