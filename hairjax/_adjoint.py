@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from ._attenuation import absorb, attenuation_partials, path_geometry, refraction_angle, residual_partials
-from ._azimuthal import azimuthal_scale, lobe_offset, trimmed_logistic, trimmed_logistic_log_partials
+from ._azimuthal import azimuthal_scale, incidence_rotation, lobe_offset, trimmed_logistic, trimmed_logistic_log_partials
 from ._longitudinal import _log_mp_exact_parts, lobe_variance_factor, longitudinal_variance, tilted_with_derivative
 from ._params import HairParams
 from ._projection import project
@@ -84,8 +84,9 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     s, d_s = _with_derivative(azimuthal_scale, params.beta_n)
     ray = project(h, sin_o, cos_o, eta)
     n, dn_s, dn_x = [], [], []
+    rotation = incidence_rotation(phi, h, ray.cos_gamma_i)
     for p in range(p_max):
-        x = lobe_offset(p, phi, h, ray.cos_gamma_i, ray.sin_gamma_t, ray.cos_gamma_t)
+        x = lobe_offset(p, rotation, ray.sin_gamma_t, ray.cos_gamma_t)
         n_p = trimmed_logistic(x, s)
         d_log_x, d_log_s = trimmed_logistic_log_partials(x, s)
         n.append(n_p)

@@ -112,19 +112,39 @@ def as_azimuth(phi) -> Azimuth:
     return phi if isinstance(phi, Azimuth) else Azimuth(jnp.cos(phi), jnp.sin(phi))
 
 
-def lobe_offset(p: int, azimuth: Azimuth, sin_gamma_i, cos_gamma_i, sin_gamma_t, cos_gamma_t):
-    """x_p = phi - Phi(p, h) wrapped to [-pi, pi], Phi = 2 p gamma_t - 2 gamma_i + p pi.
+def incidence_rotation(azimuth: Azimuth, sin_gamma_i, cos_gamma_i, *, store: bool = True) -> Azimuth:
+    """z = e^{i phi} e^{2 i gamma_i}, the part of every lobe offset that does not depend on p.
 
-    Formed as the angle of e^{i phi} e^{2 i gamma_i} (e^{-i gamma_t})^{2p} (-1)^p, one atan2
-    of products of unit complex numbers, rather than from the angles gamma_i = asin h and
-    gamma_t: those two inverse sines cost two divides with several uses each (arrays that XLA
-    on CPU writes to memory) and their polynomials are recomputed in every lobe
-    (docs/performance.md). The same angle up to rounding, and no cancellation of large angles.
+    e^{2 i gamma_i} = (cos^2 - sin^2, 2 sin cos) of gamma_i. With ``store``, the two parts are
+    stacked into one (..., 2) array behind an optimisation barrier, which XLA on CPU writes
+    to memory once: as plain products they are cheap ops, which XLA recomputes, from wo, wi
+    and h, in every kernel that forms a lobe offset (several per lobe in the closed-form
+    adjoint; the barrier keeps the simplifier from folding the stack away). Near field:
+    adjoint 335 -> 293 array accesses per pair, forward 128 -> 120, both faster. The far
+    field's (..., nodes) offsets are cheaper recomputed (``store=False``: 18 % faster there;
+    docs/performance.md).
     """
-    # e^{2 i gamma_i} = (cos^2 - sin^2, 2 sin cos) of gamma_i.
     re = cos_gamma_i * cos_gamma_i - sin_gamma_i * sin_gamma_i
     im = 2.0 * sin_gamma_i * cos_gamma_i
     re, im = azimuth.re * re - azimuth.im * im, azimuth.re * im + azimuth.im * re
+    if not store:
+        return Azimuth(re, im)
+    shape = jnp.broadcast_shapes(jnp.shape(re), jnp.shape(im))
+    z = jax.lax.optimization_barrier(jnp.stack([jnp.broadcast_to(re, shape), jnp.broadcast_to(im, shape)], -1))
+    return Azimuth(z[..., 0], z[..., 1])
+
+
+def lobe_offset(p: int, rotation: Azimuth, sin_gamma_t, cos_gamma_t):
+    """x_p = phi - Phi(p, h) wrapped to [-pi, pi], Phi = 2 p gamma_t - 2 gamma_i + p pi.
+
+    Formed as the angle of z (e^{-i gamma_t})^{2p} (-1)^p, z = e^{i phi} e^{2 i gamma_i}
+    (:func:`incidence_rotation`), one atan2 of products of unit complex numbers, rather than
+    from the angles gamma_i = asin h and gamma_t: those two inverse sines cost two divides
+    with several uses each (arrays that XLA on CPU writes to memory) and their polynomials
+    are recomputed in every lobe (docs/performance.md). The same angle up to rounding, and
+    no cancellation of large angles.
+    """
+    re, im = rotation.re, rotation.im
     if p > 0:
         # e^{-2 i gamma_t}, raised to the p-th power by repeated multiplication (p is small).
         t_re = cos_gamma_t * cos_gamma_t - sin_gamma_t * sin_gamma_t

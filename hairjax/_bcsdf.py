@@ -21,7 +21,7 @@ import numpy as np
 
 from ._adjoint import value_and_param_vjp
 from ._attenuation import absorb, attenuation_from_factors, path_factors, path_geometry, residual_from_factors
-from ._azimuthal import DETECTORS, Azimuth, as_azimuth, azimuthal_scale, detector as azimuthal_detector, lobe_offset
+from ._azimuthal import DETECTORS, Azimuth, as_azimuth, azimuthal_scale, detector as azimuthal_detector, incidence_rotation, lobe_offset
 from ._longitudinal import BESSEL_MODES, TILT_MULTIPLE, gaussian_mp, lobe_variance_factor, longitudinal_variance, mp, tilted  # noqa: F401 (re-exported)
 from ._params import HairParams, params_rules
 from ._projection import project
@@ -57,26 +57,28 @@ def longitudinal_lobes(params: HairParams, sin_theta_o, cos_theta_o, sin_theta_i
     return lobes
 
 
-def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimuth, h, *, p_max, detector):
+def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimuth, h, *, p_max, detector, store_rotation=True):
     """[N_p(phi; h) for p < p_max], per sample (no channel axis).
 
     ``azimuth``: e^{i phi} as an :class:`Azimuth` (what :func:`relative_azimuth` gives), or the
-    angle phi itself (converted with cos and sin).
+    angle phi itself (converted with cos and sin). ``store_rotation``: as ``store`` of
+    :func:`hairjax._azimuthal.incidence_rotation` (False for the far field's node axis).
     """
     azimuth = as_azimuth(azimuth)
     s = azimuthal_scale(params.beta_n)
     ray = project(h, sin_theta_o, cos_theta_o, params.eta)
-    offsets = [lobe_offset(p, azimuth, h, ray.cos_gamma_i, ray.sin_gamma_t, ray.cos_gamma_t) for p in range(p_max)]
+    rotation = incidence_rotation(azimuth, h, ray.cos_gamma_i, store=store_rotation)
+    offsets = [lobe_offset(p, rotation, ray.sin_gamma_t, ray.cos_gamma_t) for p in range(p_max)]
     return [azimuthal_detector(x, s, detector) for x in offsets]
 
 
-def azimuthal_attenuated(params: HairParams, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector):
+def azimuthal_attenuated(params: HairParams, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector, store_rotation=True):
     """[A_p N_p for p < p_max] + [A_residual / (2 pi)], each (..., C), at offsets h.
 
     ``h`` broadcasts against the sample arrays (it may carry an extra quadrature axis).
     """
     pf = path_factors(h, sin_theta_o, cos_theta_o, params.eta, params.sigma_a, channel_axis=True)
-    n = azimuthal_lobes(params, sin_theta_o, cos_theta_o, azimuth, h, p_max=p_max, detector=detector)
+    n = azimuthal_lobes(params, sin_theta_o, cos_theta_o, azimuth, h, p_max=p_max, detector=detector, store_rotation=store_rotation)
     terms = [attenuation_from_factors(p, pf) * n_p[..., None] for p, n_p in enumerate(n)]
     terms.append(residual_from_factors(p_max, pf) * (1.0 / (2.0 * PI)))
     return terms
@@ -330,7 +332,7 @@ def far_quadrature(params, sin_o, cos_o, phi, *, p_max, detector, order, panels)
     ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731 - add the node axis
     phi = as_azimuth(phi)
     phi = Azimuth(ex(phi.re), ex(phi.im))
-    terms = azimuthal_attenuated(params, ex(sin_o), ex(cos_o), phi, h, p_max=p_max, detector=detector)
+    terms = azimuthal_attenuated(params, ex(sin_o), ex(cos_o), phi, h, p_max=p_max, detector=detector, store_rotation=False)
     return [jnp.einsum("...kc,k->...c", t, weight) for t in terms]
 
 
