@@ -97,9 +97,9 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     # the channel sums of g_c dS_c / d(F, 1 - F, x = sigma_c l) that the chain rule needs.
     # Written per channel rather than on (..., C) arrays, XLA on CPU fuses each channel's
     # partials into the kernels that contract them, where an (..., C) kernel takes in no
-    # expensive per-sample producer: array accesses per pair at 2^15 pairs (float32) 407 -> 339
-    # (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp gradient); 3-10 % faster in
-    # most interleaved rounds (docs/performance.md).
+    # expensive per-sample producer: array accesses per pair at 2^15 pairs (float32), when this
+    # was written, 407 -> 339 (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp
+    # gradient); 3-10 % faster in most interleaved rounds (docs/performance.md).
     w = [m[p] * n[p] for p in range(p_max)] + ([m[p_max] * (1.0 / (2.0 * PI))] if residual else [])
     channels = jnp.shape(sigma_a)[-1]
     shape = jnp.broadcast_shapes(jnp.shape(w[0]), jnp.shape(sigma_a)[:-1])
@@ -139,6 +139,6 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
         grads = [total[k].astype(jnp.result_type(x)) for k, x in enumerate(scalars)]
         g_sigma = total[4:].astype(jnp.result_type(sigma_a))
     else:
-        grads = [_sum_to(c, jnp.shape(x)) for c, x in zip(contributions, scalars)]
-        g_sigma = _sum_to(jnp.stack(c_sigma, -1), jnp.shape(sigma_a))
+        grads = [_sum_to(c, jnp.shape(x)).astype(jnp.result_type(x)) for c, x in zip(contributions, scalars)]
+        g_sigma = _sum_to(jnp.stack(c_sigma, -1), jnp.shape(sigma_a)).astype(jnp.result_type(sigma_a))
     return value, HairParams(grads[0], g_sigma, grads[1], grads[2], grads[3])

@@ -120,9 +120,10 @@ def incidence_rotation(azimuth: Azimuth, sin_gamma_i, cos_gamma_i, *, store: boo
     to memory once: as plain products they are cheap ops, which XLA recomputes, from wo, wi
     and h, in every kernel that forms a lobe offset (several per lobe in the closed-form
     adjoint; the barrier keeps the simplifier from folding the stack away). Near field:
-    adjoint 335 -> 293 array accesses per pair, forward 128 -> 120, both faster. The far
-    field's (..., nodes) offsets are cheaper recomputed (``store=False``: 18 % faster there;
-    docs/performance.md).
+    ``bcsdf_value_and_grad`` 335 -> 293 array accesses per pair and 4-9 % faster, the forward
+    128 -> 120 and faster in two of three interleaved runs, the custom_vjp gradient within
+    noise. The far field's (..., nodes) offsets are cheaper recomputed (``store=False``;
+    storing them was 18 % slower there; docs/performance.md).
     """
     re = cos_gamma_i * cos_gamma_i - sin_gamma_i * sin_gamma_i
     im = 2.0 * sin_gamma_i * cos_gamma_i
@@ -153,7 +154,7 @@ def lobe_offset(p: int, rotation: Azimuth, sin_gamma_t, cos_gamma_t):
             re, im = re * t_re - im * t_im, re * t_im + im * t_re
     if p % 2:
         re, im = -re, -im
-    return atan2_fusable(im, re)  # one consumer (the detector): its divide fuses
+    return atan2_fusable(im, re)  # one consumer in the forward (the detector): its divide fuses
 
 
 def np_near(phi, phi_p, s, kind: str = "logistic"):
