@@ -452,6 +452,30 @@ def test_closed_gradient_batched_parameters_and_directions():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
 
 
+def test_closed_gradient_broadcast_spectral_parameters():
+    """The per-channel adjoint with parameters that broadcast against the directions: a
+    5-wavelength sigma_a per fiber (2, 1, 5), eta per fiber (2, 1), beta_n per direction
+    (3,), directions (2, 3, 3), and a cotangent with every axis. Expected values: reverse-mode
+    autodiff of the plain kernel (gradient="autodiff"), shapes included."""
+    rng = np.random.default_rng(11)
+    wo, wi, h = (x.reshape((2, 3) + x.shape[1:]) for x in _random_pairs(6, 12))
+    params = hairjax.HairParams(jnp.asarray(rng.uniform(1.3, 1.9, (2, 1))), jnp.asarray(rng.uniform(0.0, 4.0, (2, 1, 5))),
+                                0.35, jnp.asarray(rng.uniform(0.2, 0.6, 3)), -0.04)
+    cotangent = jnp.asarray(rng.normal(size=(2, 3, 5)))
+
+    def loss(p, gradient):
+        return jnp.sum(cotangent * hairjax.bcsdf(p, wo, wi, h, gradient=gradient))
+
+    ref = jax.grad(functools.partial(loss, gradient="autodiff"))(params)
+    got = jax.grad(functools.partial(loss, gradient="closed"))(params)
+    s, fused = hairjax.bcsdf_value_and_grad(params, wo, wi, h, cotangent)
+    np.testing.assert_allclose(np.asarray(s), np.asarray(hairjax.bcsdf(params, wo, wi, h)), rtol=1e-12)
+    for grads in (got, fused):
+        for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref)):
+            assert a.shape == b.shape and a.dtype == b.dtype
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
+
+
 def test_closed_gradient_matches_finite_differences():
     """The closed-form adjoint against central finite differences (independent of autodiff)."""
     base = hairjax.HairParams(1.55, jnp.array([0.3, 0.9]), 0.35, 0.4, 0.05)
