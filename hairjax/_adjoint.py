@@ -17,8 +17,8 @@ Fresnel (``jax.jvp``); every other partial is a closed form from the kernel that
 :func:`hairjax._attenuation.attenuation_partials`). The value terms are those kernels' own.
 
 Why: reverse-mode autodiff of the kernel makes XLA on CPU write ~130 per-sample arrays
-(every multiply-used intermediate of the backward pass); this form writes ~50 and is
-1.6-2.3x faster (docs/performance.md). It is checked against autodiff of the plain kernel in
+(every multiply-used intermediate of the backward pass); this form writes ~55 and is
+1.3-2.3x faster (docs/performance.md). It is checked against autodiff of the plain kernel in
 tests/test_bcsdf.py.
 """
 

@@ -252,7 +252,7 @@ def bcsdf(
       residual: include the residual lobe (p >= p_max).
       gradient: how JAX differentiates it. "autodiff" (default): plain JAX, every mode
         (``grad``, ``jvp``, ``jacfwd``, higher orders). "closed": reverse mode w.r.t. the
-        parameters through the closed-form adjoint (:mod:`hairjax._adjoint`), 1.6-2.3x cheaper
+        parameters through the closed-form adjoint (:mod:`hairjax._adjoint`), 1.3-2.3x cheaper
         than "autodiff" (docs/performance.md); derivatives w.r.t. wo, wi and h, if asked
         for, still by autodiff; forward mode (``jvp``, ``jacfwd``) is not available. Only
         with longitudinal="exact" and detector="logistic". Values are identical.
@@ -275,9 +275,9 @@ def bcsdf_value_and_grad(params: HairParams, wo, wi, h, cotangent=None, *, p_max
 
     The adjoint step of a renderer or fit that knows the cotangent of the BCSDF values
     before it evaluates them (a weighted sum, radiative backpropagation), without a
-    custom_vjp round trip: 2.4-3x the cost of :func:`bcsdf` alone, within a few percent of
-    ``jax.value_and_grad`` with gradient="closed", against ~6x with autodiff
-    (docs/performance.md). Exact longitudinal lobe, logistic detector.
+    custom_vjp round trip: 2.1-3.2x the cost of :func:`bcsdf` alone, within a few percent of
+    ``jax.value_and_grad`` with gradient="closed", against 3-6x with autodiff (chunked, on
+    the 2-core test machines; docs/performance.md). Exact longitudinal lobe, logistic detector.
 
     Args:
       params, wo, wi, h, p_max, residual: as :func:`bcsdf`.
