@@ -108,14 +108,16 @@ def candidates(field: str):
 
 @functools.lru_cache(maxsize=64)
 def _compiled(config: ModelConfig):
-    """``config`` as one jitted program (compiled once per configuration and input shape).
+    """``config`` as one jitted program (compiled once per configuration and input shape),
+    with :func:`hairjax.compiler_options` as the chunked drivers are: the one program that both
+    the error search and :func:`measure_cost` run.
 
     The search evaluates each candidate on a few parameter samples: op-by-op (eager) dispatch
     compiles every primitive of the far-field quadrature anew for each order and precision,
     2.4-5.8 s per candidate on a 2-core VM against 0.8-1.0 s for the whole program under
     ``jit`` (docs/performance.md).
     """
-    return jax.jit(lambda params, wo, wi, h: config(params, wo, wi, h))
+    return _compile.jit(lambda params, wo, wi, h: config(params, wo, wi, h))
 
 
 @functools.lru_cache(maxsize=2)
@@ -231,10 +233,7 @@ def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 1
     wo, wi, h = probe_pairs(pairs, seed=123)
     dt = config.dtype
     args = (jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), params), jnp.asarray(wo, dt), jnp.asarray(wi, dt), jnp.asarray(h, dt))
-    if config.field == "near":
-        fn = _compile.jit(lambda p, a, b, c: bcsdf(p, a, b, c, **config.kwargs))
-    else:
-        fn = _compile.jit(lambda p, a, b, c: bcsdf_far(p, a, b, **config.kwargs))
+    fn = _compiled(config)  # inputs already in the configuration's precision: its casts are no-ops
     fn(*args).block_until_ready()
     ts = []
     for _ in range(reps):
