@@ -8,7 +8,11 @@ call's arrays stay in cache, and both cores still share every call (XLA splits e
 in two); measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster (docs/performance.md). A
 ``lax.map`` over chunks inside one program does not do this: XLA runs a loop body on one
 core. The calls are compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU,
-reductions kept in XLA) unless ``compiler_options`` says otherwise.
+reductions kept in XLA) unless ``compiler_options`` says otherwise. Their input checks are
+deferred (:func:`hairjax._validate.deferred`): each call returns its checks as a flag instead
+of holding an ``error_if`` host callback, which costs ~0.3 ms per call on CPU; after the last
+call the flags are read at once, and a failed chunk is rerun with its checks in the program,
+which raises the usual message.
 
 These drivers are for eager use (outside ``jit``): they dispatch one compiled call per chunk.
 Inside your own ``jit`` or ``grad``, call the function directly.
@@ -20,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _compile
+from . import _compile, _validate
 
 # Sized so that one call's intermediates fit the 32 MB L3 cache: ~25 arrays per pair forward
 # (2^18 float32 pairs = 26 MB), ~130 for the autodiff gradient (2^15 pairs = 17 MB); halved for
@@ -36,8 +40,16 @@ def _default_chunk(float32_chunk, arrays):
     itemsize = max((d.itemsize for d in dtypes if jnp.issubdtype(d, jnp.floating)), default=4)
     return max(1, float32_chunk * 4 // itemsize)
 
-_jitted = weakref.WeakKeyDictionary()
+_jitted = weakref.WeakKeyDictionary()  # deferred checks (module doc)
 _value_and_grad = weakref.WeakKeyDictionary()
+_jitted_checked = weakref.WeakKeyDictionary()  # checks in the program, to raise for a failed chunk
+_value_and_grad_checked = weakref.WeakKeyDictionary()
+
+
+def _deferred_value_and_grad(loss):
+    """``((loss, failed), grad)``: the checks are deferred inside the gradient (as its aux output),
+    where the loss is traced."""
+    return jax.value_and_grad(_validate.deferred(loss), has_aux=True)
 
 
 def _cached(cache, fn, make, options):
@@ -106,8 +118,12 @@ def chunked(fn, *, chunk=None, compiler_options=None):
 
     def run(params, *arrays):
         _, parts = _split(arrays, _default_chunk(FORWARD_CHUNK, arrays) if chunk is None else chunk)
-        f = _cached(_jitted, fn, lambda g: g, compiler_options)
-        return jnp.concatenate([f(params, *part) for part in parts], axis=0)
+        f = _cached(_jitted, fn, _validate.deferred, compiler_options)
+        results = [f(params, *part) for part in parts]
+        out = jnp.concatenate([r for r, _ in results], axis=0)
+        checked = lambda k: _cached(_jitted_checked, fn, lambda g: g, compiler_options)(params, *parts[k])  # noqa: E731
+        _validate.raise_failed([failed for _, failed in results], checked)
+        return out
 
     return run
 
@@ -123,11 +139,15 @@ def chunked_value_and_grad(loss, params, *arrays, chunk=None, compiler_options=N
     :func:`chunked`.
     """
     _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)
-    vg = _cached(_value_and_grad, loss, jax.value_and_grad, compiler_options)
-    value, grad = vg(params, *parts[0])
+    vg = _cached(_value_and_grad, loss, _deferred_value_and_grad, compiler_options)
+    (value, failed), grad = vg(params, *parts[0])
+    flags = [failed]
     for part in parts[1:]:
-        v, g = vg(params, *part)
+        (v, failed), g = vg(params, *part)
         value = value + v
         grad = jax.tree.map(jnp.add, grad, g)
+        flags.append(failed)
+    checked = lambda k: _cached(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options)(params, *parts[k])  # noqa: E731
+    _validate.raise_failed(flags, checked)
     return value, grad
 

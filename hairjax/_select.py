@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _compile
+from . import _compile, _validate
 from ._bcsdf import bcsdf, bcsdf_far
 from ._params import HairParams
 
@@ -116,8 +116,21 @@ def _compiled(config: ModelConfig):
     compiles every primitive of the far-field quadrature anew for each order and precision,
     2.4-5.8 s per candidate on a 2-core VM against 0.8-1.0 s for the whole program under
     ``jit`` (docs/performance.md).
+
+    The input checks are deferred (:func:`hairjax._validate.deferred`), as in the chunked
+    drivers: an ``error_if`` host callback would add ~0.3 ms to every timed call (~5 ns per
+    pair at 2^16 pairs), which is not the cost of the model. ``.program`` is the compiled
+    program itself, returning ``(values, failed)``; calling the result raises on bad input.
     """
-    return _compile.jit(lambda params, wo, wi, h: config(params, wo, wi, h))
+    program = _compile.jit(_validate.deferred(lambda params, wo, wi, h: config(params, wo, wi, h)))
+
+    def run(params, wo, wi, h):
+        out, failed = program(params, wo, wi, h)
+        _validate.raise_failed([failed], lambda _: config(params, wo, wi, h))
+        return out
+
+    run.program = program
+    return run
 
 
 @functools.lru_cache(maxsize=2)
@@ -233,12 +246,12 @@ def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 1
     wo, wi, h = probe_pairs(pairs, seed=123)
     dt = config.dtype
     args = (jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), params), jnp.asarray(wo, dt), jnp.asarray(wi, dt), jnp.asarray(h, dt))
-    fn = _compiled(config)  # inputs already in the configuration's precision: its casts are no-ops
-    fn(*args).block_until_ready()
+    fn = _compiled(config).program  # inputs already in the configuration's precision: its casts are no-ops
+    _validate.raise_failed([fn(*args)[1]], lambda _: config(*args))
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        fn(*args).block_until_ready()
+        jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t0)
     return float(np.min(ts)) / pairs * 1e9
 

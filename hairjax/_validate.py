@@ -10,8 +10,18 @@ Each rule returns ``(bad, message)``. ``check_*`` applies one rule to its argume
 ``error_if`` for all arguments. That matters for speed: separate checks on each input
 split XLA's fused kernel and cost ~50 ns per evaluation of ``bcsdf``, a single check on the
 output ~10 ns (docs/performance.md).
+
+A program that holds an ``error_if`` (a host callback) runs ~0.3 ms longer per call on CPU,
+whether the check fails or not (measured: 2^18 pairs of ``bcsdf`` in 4.6-4.8 ms with the
+check, 4.1-4.4 ms with the same check returned as an output; docs/performance.md). hairjax's
+own compiled drivers therefore trace their function under :func:`deferred`, which returns the
+checks as one boolean output; the host raises afterwards with the same error
+(:func:`raise_failed`). Such programs have no host callback, so jax's persistent compilation
+cache also stores them.
 """
 
+import functools
+import threading
 from typing import Callable, NamedTuple
 
 import equinox as eqx
@@ -111,7 +121,10 @@ def check(x, rule, *args):
     """``x`` with a run-time check of ``rule(x, *args)`` (raises its message eagerly or under jit)."""
     x = jnp.asarray(x)
     bad, message = rule(x, *args)
-    return eqx.error_if(x, jnp.any(bad), message)
+    bad = jnp.any(bad)
+    if _record(bad):
+        return x
+    return eqx.error_if(x, bad, message)
 
 
 def check_eta(eta, name="eta"):
@@ -167,4 +180,79 @@ def checked(out, rules):
             code = jnp.where(bad, jnp.asarray(k, code_dtype), code)
         firsts.append(jnp.min(code))
     first = jnp.min(jnp.stack(firsts))
+    if _record(first < count):
+        return out
     return eqx.branched_error_if(out, first < count, jnp.minimum(first, count - 1), [m for _, m in rules])
+
+
+# Deferred checks (module doc). A stack of (trace, flags), one entry per active `deferred` call.
+class _Deferrals(threading.local):
+    def __init__(self):
+        self.stack = []
+
+
+_deferrals = _Deferrals()
+
+
+def _current_trace():
+    """The trace that jax ops are recorded into now, or None if this jax does not expose it (then
+    nothing is deferred and every check stays in the program: slower, never wrong)."""
+    try:
+        from jax._src import core
+        return core.trace_ctx.trace
+    except (ImportError, AttributeError):
+        return None
+
+
+def _record(bad) -> bool:
+    """Hand the scalar flag ``bad`` to the innermost :func:`deferred` call, if the check is traced
+    at that call's own level; False otherwise (the caller keeps the check in the program).
+
+    Only a flag of the wrapper's own trace can become its output: one traced inside ``vmap``,
+    ``grad``, ``lax.map``, ``cond`` or an inner ``jit`` of the wrapped function would leak a
+    tracer (or, for an inner ``jit``, be cached without its check), so those checks stay as
+    they are.
+    """
+    if not _deferrals.stack:
+        return False
+    trace, flags = _deferrals.stack[-1]
+    if trace is None or _current_trace() is not trace:
+        return False
+    flags.append(bad)
+    return True
+
+
+def deferred(fn):
+    """``fn`` returning ``(fn(*args), failed)``: the checks of :func:`checked` and :func:`check` that
+    ``fn`` makes at its own trace level become the boolean ``failed`` (True if any rule failed)
+    instead of ``error_if`` host callbacks. Pass ``failed`` to :func:`raise_failed` on the host.
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        flags = []
+        _deferrals.stack.append((_current_trace(), flags))
+        try:
+            out = fn(*args, **kwargs)
+        finally:
+            _deferrals.stack.pop()
+        return out, functools.reduce(jnp.logical_or, flags, jnp.asarray(False))
+
+    return wrapped
+
+
+def raise_failed(failed, rerun):
+    """Raise the error of the first failed call, else return.
+
+    ``failed``: the flags of :func:`deferred` calls, in call order (read in one transfer, after
+    the calls are dispatched). ``rerun(k)``: call ``k`` again with its checks in the program,
+    which raises the message that names the argument and its range, as the undeferred function
+    would.
+    """
+    bad = np.flatnonzero(np.asarray(jax.device_get(list(failed)), dtype=bool).reshape(-1))
+    if bad.size == 0:
+        return
+    k = int(bad[0])
+    jax.block_until_ready(rerun(k))
+    raise RuntimeError(f"hairjax internal error: call {k} failed a deferred input check that passed when rerun with "
+                       "the check in the program; please report this")

@@ -106,3 +106,81 @@ def test_compiler_options_are_per_kernel_and_leave_values_alone(monkeypatch):
     with pytest.raises(TypeError, match="compiler_options must be a dict"):
         hairjax.chunked_value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum(), PARAMS, wo, wi, h,
                                        compiler_options=512)
+
+
+def _bad_h_at(h, k):
+    return h.at[k].set(2.0)
+
+
+def test_chunked_checks_are_deferred_out_of_the_program_and_still_raise():
+    """The chunked drivers return their input checks as a flag instead of an error_if host
+    callback (which costs ~0.3 ms per call on CPU and keeps jax's persistent cache from storing
+    the program), then raise on the host. Expected behaviour: the errors of the unchunked
+    functions, whose messages name the argument (tests/test_bcsdf.py); the lowered program has
+    no callback while the unchunked bcsdf under jit has one."""
+    from hairjax import _validate
+
+    wo, wi, h = _pairs(10)
+    lowered = lambda f: jax.jit(f).lower(PARAMS, wo, wi, h).as_text()  # noqa: E731
+    assert "callback" in lowered(hairjax.bcsdf)
+    assert "callback" not in lowered(_validate.deferred(hairjax.bcsdf))
+    forward = hairjax.chunked(hairjax.bcsdf, chunk=4)
+    loss = lambda p, a, b, c: jnp.sum(hairjax.bcsdf(p, a, b, c))  # noqa: E731
+    closed = lambda p, a, b, c: jnp.sum(hairjax.bcsdf(p, a, b, c, gradient="closed"))  # noqa: E731
+    bad_wo = wo.at[9].set(wo[9] * 1.01)  # in the last, short chunk
+    bad_params = hairjax.HairParams(1.55, jnp.array([0.2, 0.5, 1.0]), 0.0, 0.35, 0.035)
+    for args, match in (((PARAMS, wo, wi, _bad_h_at(h, 6)), "h must be finite and in"),
+                        ((PARAMS, bad_wo, wi, h), "wo must be a finite unit vector"),
+                        ((bad_params, wo, wi, h), r"params\.beta_m")):
+        with pytest.raises(Exception, match=match):
+            forward(*args)
+        for f in (loss, closed):
+            with pytest.raises(Exception, match=match):
+                hairjax.chunked_value_and_grad(f, *args, chunk=4)
+    # good input: the values and gradients of one call
+    np.testing.assert_allclose(forward(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10)
+    value, grad = hairjax.chunked_value_and_grad(closed, PARAMS, wo, wi, h, chunk=4)
+    value_ref, grad_ref = jax.value_and_grad(loss)(PARAMS, wo, wi, h)
+    np.testing.assert_allclose(value, value_ref, rtol=1e-10)
+    for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(grad_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-14)
+
+
+def test_checks_under_inner_transformations_stay_in_the_program():
+    """A check traced inside vmap or an inner jit of the chunked function cannot become the
+    driver's output flag (a leaked tracer, or an inner jit cached without its check): it stays
+    an in-program check. Expected: values equal to the direct call, errors still raised, and the
+    inner jitted function still raising when called on its own afterwards."""
+    wo, wi, h = _pairs(10, seed=3)
+
+    def vmapped(p, wo, wi, h):
+        return jax.vmap(hairjax.bcsdf, in_axes=(None, 0, 0, 0))(p, wo[:, None], wi[:, None], h[:, None])[:, 0]
+
+    np.testing.assert_allclose(hairjax.chunked(vmapped, chunk=4)(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10)
+    with pytest.raises(Exception, match="h must be finite and in"):
+        hairjax.chunked(vmapped, chunk=4)(PARAMS, wo, wi, _bad_h_at(h, 5))
+    inner = jax.jit(hairjax.bcsdf)
+    np.testing.assert_allclose(hairjax.chunked(inner, chunk=5)(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10)
+    with pytest.raises(Exception, match="h must be finite and in"):
+        inner(PARAMS, wo[:5], wi[:5], _bad_h_at(h[:5], 2))
+
+
+def test_deferred_collects_both_kinds_of_check_and_raise_failed_reruns_the_first_failure():
+    """hairjax._validate.deferred turns check() and checked() into one flag; raise_failed reads
+    the flags and reruns the first failed call, which raises; a rerun that does not raise is an
+    internal error, reported as such rather than passed over. Expected flags: the rules' own
+    verdicts on these inputs (eta >= 1; h in [-1, 1])."""
+    from hairjax import _validate
+
+    def f(eta, h):
+        return _validate.check_eta(eta) + _validate.checked(h, [_validate.h_rule(h)])
+
+    g = jax.jit(_validate.deferred(f))
+    assert not bool(g(1.5, 0.5)[1])
+    assert bool(g(0.5, 0.5)[1]) and bool(g(1.5, 1.5)[1])
+    calls = []
+    assert _validate.raise_failed([jnp.asarray(False), jnp.asarray(False)], calls.append) is None and not calls
+    with pytest.raises(Exception, match="eta must be"):
+        _validate.raise_failed([jnp.asarray(False), jnp.asarray(True)], lambda k: f(0.5, 0.5))
+    with pytest.raises(RuntimeError, match="internal error: call 1"):
+        _validate.raise_failed([jnp.asarray(False), jnp.asarray(True), jnp.asarray(True)], lambda k: None)
