@@ -10,9 +10,10 @@ in two); measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster (docs/perform
 core. The calls are compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU,
 reductions kept in XLA) unless ``compiler_options`` says otherwise. Their input checks are
 deferred (:func:`hairjax._validate.deferred`): each call returns its checks as a flag instead
-of holding an ``error_if`` host callback, which costs ~0.3 ms per call on CPU; after the last
-call the flags are read at once, and a failed chunk is rerun with its checks in the program,
-which raises the usual message.
+of holding an ``error_if`` host callback, which slows calls dispatched back to back and keeps
+jax's persistent cache from storing the program; after the last call the flags are read at
+once, and a failed chunk is rerun with its checks in the program, which raises the usual
+message.
 
 These drivers are for eager use (outside ``jit``): they dispatch one compiled call per chunk.
 Inside your own ``jit`` or ``grad``, call the function directly.

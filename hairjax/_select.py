@@ -118,9 +118,11 @@ def _compiled(config: ModelConfig):
     ``jit`` (docs/performance.md).
 
     The input checks are deferred (:func:`hairjax._validate.deferred`), as in the chunked
-    drivers: an ``error_if`` host callback would add ~0.3 ms to every timed call (~5 ns per
-    pair at 2^16 pairs), which is not the cost of the model. ``.program`` is the compiled
-    program itself, returning ``(values, failed)``; calling the result raises on bad input.
+    drivers, so that the persistent cache can store the programs and the timings carry no host
+    callback (measured on the default configuration, 2^16 pairs, 40 single calls: fastest
+    21.1 against 20.8 ns per pair with the callback, median 24.0 against 29.9). ``.program``
+    is the compiled program itself, returning ``(values, failed)``; calling the result raises
+    on bad input.
     """
     program = _compile.jit(_validate.deferred(lambda params, wo, wi, h: config(params, wo, wi, h)))
 

@@ -11,13 +11,13 @@ Each rule returns ``(bad, message)``. ``check_*`` applies one rule to its argume
 split XLA's fused kernel and cost ~50 ns per evaluation of ``bcsdf``, a single check on the
 output ~10 ns (docs/performance.md).
 
-A program that holds an ``error_if`` (a host callback) runs ~0.3 ms longer per call on CPU,
-whether the check fails or not (measured: 2^18 pairs of ``bcsdf`` in 4.6-4.8 ms with the
-check, 4.1-4.4 ms with the same check returned as an output; docs/performance.md). hairjax's
-own compiled drivers therefore trace their function under :func:`deferred`, which returns the
-checks as one boolean output; the host raises afterwards with the same error
-(:func:`raise_failed`). Such programs have no host callback, so jax's persistent compilation
-cache also stores them.
+A program that holds an ``error_if`` (a host callback) is never stored by jax's persistent
+compilation cache, and calls of it dispatched back to back run slower on CPU, whether the
+check fails or not (measured, 100 calls in a row: 4096 pairs of ``bcsdf`` 430-470 against
+150-160 us per call with the same check returned as an output; 2^18 pairs 4.6-4.8 against
+4.1-4.4 ms; docs/performance.md). hairjax's own compiled drivers therefore trace their
+function under :func:`deferred`, which returns the checks as one boolean output; the host
+raises afterwards with the same error (:func:`raise_failed`).
 """
 
 import functools

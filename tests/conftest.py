@@ -1,7 +1,9 @@
 """Test configuration: float64 available (tests pick their dtype explicitly), and JAX's
-persistent compilation cache. The cache holds only programs without hairjax's run-time
-checks: jax does not store programs with host callbacks, and equinox's ``error_if`` is one
-(docs/performance.md), so most of the suite's compile time is paid in every run."""
+persistent compilation cache. jax does not store programs with host callbacks, and equinox's
+``error_if`` (the run-time checks) is one: the cache holds the chunked drivers' and
+select_model's programs, whose checks are deferred out of the program
+(hairjax._validate.deferred), and programs without checks; a test's own ``jax.jit`` of a
+checked function is compiled in every run (docs/performance.md)."""
 
 import os
 

@@ -114,8 +114,8 @@ def _bad_h_at(h, k):
 
 def test_chunked_checks_are_deferred_out_of_the_program_and_still_raise():
     """The chunked drivers return their input checks as a flag instead of an error_if host
-    callback (which costs ~0.3 ms per call on CPU and keeps jax's persistent cache from storing
-    the program), then raise on the host. Expected behaviour: the errors of the unchunked
+    callback (which slows calls dispatched back to back and keeps jax's persistent cache from
+    storing the program), then raise on the host. Expected behaviour: the errors of the unchunked
     functions, whose messages name the argument (tests/test_bcsdf.py); the lowered program has
     no callback while the unchunked bcsdf under jit has one."""
     from hairjax import _validate
