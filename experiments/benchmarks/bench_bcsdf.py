@@ -45,6 +45,10 @@ ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for
 ap.add_argument("--no-far", action="store_true")
 ap.add_argument("--no-numpy", action="store_true")
 ap.add_argument("--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts")
+ap.add_argument("--interleaved", type=int, default=0, metavar="ROUNDS",
+                help="also time Mitsuba and hairjax's chunked forward and closed gradient (float32) in ROUNDS alternating rounds "
+                "(fastest of 3 calls each) and print the three target ratios per round (robust to the host's load drifting "
+                "between the rows)")
 args = ap.parse_args()
 if args.wide:
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_prefer_vector_width=512").strip()
@@ -249,41 +253,46 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     return out
 
 
+def _mitsuba_runners(mi, dr, wi_m, wo_m):
+    """Mitsuba's eval and its AD gradient w.r.t. the five parameters, as timed calls (inside its variant)."""
+    bsdf = mi.load_dict(peers._bsdf_dict(**PARAMS))
+    si = peers._si(mi, dr, wi_m.astype(np.float32))
+    wo_v = peers._vec(mi, wo_m.astype(np.float32))
+    dr.eval(si, wo_v)
+    ctx = mi.BSDFContext()
+    params = mi.traverse(bsdf)
+
+    def run_f():
+        r = bsdf.eval(ctx, si, wo_v)
+        dr.eval(r)
+        dr.sync_thread()
+        return r
+
+    def run_g():
+        for key in peers._GRAD_KEYS.values():
+            x = params[key]
+            dr.enable_grad(x)
+            params[key] = x
+        params.update()
+        val = bsdf.eval(ctx, si, wo_v)
+        dr.backward(dr.sum(val.x + val.y + val.z))
+        gs = [dr.grad(params[k]) for k in peers._GRAD_KEYS.values()]
+        dr.eval(*gs)
+        dr.sync_thread()
+        return gs
+
+    return run_f, run_g
+
+
 def bench_mitsuba(wi_m, wo_m, n, reps, rows):
     import drjit as dr
 
     with peers._variant("llvm_ad_rgb") as mi:
-        bsdf = mi.load_dict(peers._bsdf_dict(**PARAMS))
-        si = peers._si(mi, dr, wi_m.astype(np.float32))
-        wo_v = peers._vec(mi, wo_m.astype(np.float32))
-        dr.eval(si, wo_v)
-        ctx = mi.BSDFContext()
-
-        def run_f():
-            r = bsdf.eval(ctx, si, wo_v)
-            dr.eval(r)
-            dr.sync_thread()
-            return r
-
+        run_f, run_g = _mitsuba_runners(mi, dr, wi_m, wo_m)
         t0 = time.perf_counter()
         values = np.asarray(run_f(), np.float64).reshape(3, -1).T
         tc_f = time.perf_counter() - t0
         t_f = best_time(run_f, reps)
-        params = mi.traverse(bsdf)
-
-        def run_g():
-            for key in peers._GRAD_KEYS.values():
-                x = params[key]
-                dr.enable_grad(x)
-                params[key] = x
-            params.update()
-            val = bsdf.eval(ctx, si, wo_v)
-            dr.backward(dr.sum(val.x + val.y + val.z))
-            gs = [dr.grad(params[k]) for k in peers._GRAD_KEYS.values()]
-            dr.eval(*gs)
-            dr.sync_thread()
-            return gs
-
         t0 = time.perf_counter()
         run_g()
         tc_g = time.perf_counter() - t0
@@ -291,6 +300,59 @@ def bench_mitsuba(wi_m, wo_m, n, reps, rows):
     rows.append(("Mitsuba 3 llvm_ad_rgb eval", "float32", t_f / n * 1e9, tc_f))
     rows.append(("Mitsuba 3 llvm_ad_rgb grad(5 params)", "float32", t_g / n * 1e9, tc_g))
     return t_f / n, t_g / n, values
+
+
+def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
+    """The three targets from ``rounds`` rounds that time Mitsuba and hairjax (float32, the library's
+    chunked drivers) one after the other, the order alternating, so that the host's load drifts
+    over both sides of each ratio alike. Prints, per target, the median of the per-round ratios,
+    the rounds that meet it, and the ratio of the fastest times. A round's time for each call is
+    the fastest of three calls in a row."""
+    import drjit as dr
+
+    params = hair_params("float32")
+    wo_j, wi_j, h_j = (jnp.asarray(x, "float32") for x in (wo, wi, h))
+    forward = hairjax.chunked(hairjax.bcsdf)
+    hj = {
+        "forward": lambda: forward(params, wo_j, wi_j, h_j).block_until_ready(),
+        "grad": lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j)),
+    }
+    with peers._variant("llvm_ad_rgb") as mi:
+        # Two plugin instances: after the gradient call its parameters carry AD state, and
+        # the same instance's eval is then slower (12.7-13.5 against 9.4-10 ns per pair here).
+        mf, _ = _mitsuba_runners(mi, dr, wi_m, wo_m)
+        _, mg = _mitsuba_runners(mi, dr, wi_m, wo_m)
+        calls = {"mitsuba forward": mf, "mitsuba grad": mg, "hairjax forward": hj["forward"], "hairjax grad": hj["grad"]}
+        for f in calls.values():
+            f()  # warm-up (compiles)
+        ts = {k: [] for k in calls}
+        for r in range(rounds):
+            items = list(calls.items())
+            for k, f in items if r % 2 == 0 else items[::-1]:
+                # The fastest of three calls in a row: a single call measures whatever ran just
+                # before (the other runtime's worker threads spin for a while after their work,
+                # and a cold call is slower; Mitsuba's single calls measured 0.3-4.6x hairjax's
+                # forward in two trial runs), and the repeats keep each side warm.
+                best = np.inf
+                for _ in range(3):
+                    t0 = time.perf_counter()
+                    f()
+                    best = min(best, time.perf_counter() - t0)
+                ts[k].append(best)
+        # Each side alone again, back to back as in the rows above, for comparison.
+        alone = {k: best_time(calls[k], 5) / n * 1e9 for k in ("mitsuba forward", "hairjax forward")}
+    ts = {k: np.asarray(v) / n * 1e9 for k, v in ts.items()}
+    print(f"\ninterleaved, {rounds} rounds (float32, chunked drivers, ns per pair: fastest / median)")
+    for k, v in ts.items():
+        print(f"  {k:<16} {v.min():8.1f} / {np.median(v):8.1f}")
+    print("  after the rounds, each alone (fastest of 5 in a row): " + ", ".join(f"{k} {v:.1f}" for k, v in alone.items()))
+    targets = (("forward / Mitsuba", ts["hairjax forward"], ts["mitsuba forward"], 2.0),
+               ("closed grad / Mitsuba grad", ts["hairjax grad"], ts["mitsuba grad"], 0.4),
+               ("closed grad / forward", ts["hairjax grad"], ts["hairjax forward"], 3.0))
+    for name, a, b, target in targets:
+        ratio = a / b
+        print(f"  {name:<27} median of per-round ratios {np.median(ratio):6.3f}, range {ratio.min():.3f}-{ratio.max():.3f}, "
+              f"<= {target} in {int((ratio <= target).sum())} of {rounds} rounds; fastest / fastest {a.min() / b.min():.3f}")
 
 
 def bench_numpy(wi_m, wo_m, n, reps, rows, dtype):
@@ -355,6 +417,8 @@ def main():
             print(f"  agreement NumPy[{dt}] vs Mitsuba: median / max relative difference = %.2e / %.2e" % rel_diff(r[2], mit[2]))
         if "float32" in npy:
             print(f"  NumPy float32 forward / Mitsuba = {npy['float32'][0] / mit[0]:.1f}")
+    if args.interleaved and HAVE_MITSUBA:
+        interleaved_targets(wi_m, wo_m, wo, wi, h, n, args.interleaved)
 
 
 if __name__ == "__main__":
