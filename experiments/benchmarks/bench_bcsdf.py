@@ -9,6 +9,8 @@ Run by hand (nothing here is asserted in a test)::
     python experiments/benchmarks/bench_bcsdf.py                 # 1e6 pairs, float32 + float64
     python experiments/benchmarks/bench_bcsdf.py --n 200000 --reps 3
     python experiments/benchmarks/bench_bcsdf.py --wide           # XLA_FLAGS=--xla_cpu_prefer_vector_width=512
+    python experiments/benchmarks/bench_bcsdf.py --n 1000000 --no-far --no-numpy --dtypes float32 --interleaved 20
+                                                                  # + the target ratios from alternating rounds
 
 Rows (ns per evaluation = time / N; one evaluation = one direction pair, all 3 RGB channels):
   hairjax bcsdf (near field, h from the Mitsuba frame) forward and gradient w.r.t. all five
@@ -329,10 +331,10 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
         for r in range(rounds):
             items = list(calls.items())
             for k, f in items if r % 2 == 0 else items[::-1]:
-                # The fastest of three calls in a row: a single call measures whatever ran just
-                # before (the other runtime's worker threads spin for a while after their work,
-                # and a cold call is slower; Mitsuba's single calls measured 0.3-4.6x hairjax's
-                # forward in two trial runs), and the repeats keep each side warm.
+                # The fastest of three calls in a row: a single call also measures whatever ran
+                # just before it (the other runtime's worker threads spin for a while after their
+                # work, and a cold call is slower). In two trial runs with single calls the
+                # per-round forward ratio spread over 0.22-2.77. The repeats keep each side warm.
                 best = np.inf
                 for _ in range(3):
                     t0 = time.perf_counter()
