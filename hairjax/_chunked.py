@@ -47,6 +47,12 @@ _jitted_checked = weakref.WeakKeyDictionary()  # checks in the program, to raise
 _value_and_grad_checked = weakref.WeakKeyDictionary()
 
 
+def _rerun_checked(cache, fn, make, options, params, parts):
+    """``rerun(k)`` for :func:`hairjax._validate.raise_failed`: chunk ``k`` through ``make(fn)``
+    compiled with its checks in the program (compiled only when a chunk has failed)."""
+    return lambda k: _cached(cache, fn, make, options)(params, *parts[k])
+
+
 def _deferred_value_and_grad(loss):
     """``((loss, failed), grad)``: the checks are deferred inside the gradient (as its aux output),
     where the loss is traced."""
@@ -122,8 +128,7 @@ def chunked(fn, *, chunk=None, compiler_options=None):
         f = _cached(_jitted, fn, _validate.deferred, compiler_options)
         results = [f(params, *part) for part in parts]
         out = jnp.concatenate([r for r, _ in results], axis=0)
-        checked = lambda k: _cached(_jitted_checked, fn, lambda g: g, compiler_options)(params, *parts[k])  # noqa: E731
-        _validate.raise_failed([failed for _, failed in results], checked)
+        _validate.raise_failed([failed for _, failed in results], _rerun_checked(_jitted_checked, fn, lambda g: g, compiler_options, params, parts))
         return out
 
     return run
@@ -148,7 +153,6 @@ def chunked_value_and_grad(loss, params, *arrays, chunk=None, compiler_options=N
         value = value + v
         grad = jax.tree.map(jnp.add, grad, g)
         flags.append(failed)
-    checked = lambda k: _cached(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options)(params, *parts[k])  # noqa: E731
-    _validate.raise_failed(flags, checked)
+    _validate.raise_failed(flags, _rerun_checked(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options, params, parts))
     return value, grad
 

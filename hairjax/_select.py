@@ -248,8 +248,9 @@ def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 1
     wo, wi, h = probe_pairs(pairs, seed=123)
     dt = config.dtype
     args = (jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), params), jnp.asarray(wo, dt), jnp.asarray(wi, dt), jnp.asarray(h, dt))
-    fn = _compiled(config).program  # inputs already in the configuration's precision: its casts are no-ops
-    _validate.raise_failed([fn(*args)[1]], lambda _: config(*args))
+    run = _compiled(config)  # inputs already in the configuration's precision: its casts are no-ops
+    run(*args)  # warm-up; raises on bad input
+    fn = run.program  # timed without the host's read of the check flag
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()

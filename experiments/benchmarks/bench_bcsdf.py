@@ -315,16 +315,17 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
     params = hair_params("float32")
     wo_j, wi_j, h_j = (jnp.asarray(x, "float32") for x in (wo, wi, h))
     forward = hairjax.chunked(hairjax.bcsdf)
-    hj = {
-        "forward": lambda: forward(params, wo_j, wi_j, h_j).block_until_ready(),
-        "grad": lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j)),
-    }
     with peers._variant("llvm_ad_rgb") as mi:
         # Two plugin instances: after the gradient call its parameters carry AD state, and
         # the same instance's eval is then slower (12.7-13.5 against 9.4-10 ns per pair here).
         mf, _ = _mitsuba_runners(mi, dr, wi_m, wo_m)
         _, mg = _mitsuba_runners(mi, dr, wi_m, wo_m)
-        calls = {"mitsuba forward": mf, "mitsuba grad": mg, "hairjax forward": hj["forward"], "hairjax grad": hj["grad"]}
+        calls = {
+            "mitsuba forward": mf,
+            "mitsuba grad": mg,
+            "hairjax forward": lambda: forward(params, wo_j, wi_j, h_j).block_until_ready(),
+            "hairjax grad": lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j)),
+        }
         for f in calls.values():
             f()  # warm-up (compiles)
         ts = {k: [] for k in calls}
