@@ -38,6 +38,20 @@ def azimuthal_scale(beta_n):
     return SQRT_PI_OVER_8 * (0.265 * beta_n + 1.194 * b2 + 5.372 * b22)
 
 
+def _trimmed_logistic(x, s, weight):
+    """weight * D(x): the weight is multiplied in before the last operation, the division.
+
+    XLA on CPU writes an expensive op with one consumer into that consumer's kernel unless the
+    consumer reuses its elements, as the (..., C) channel stage does. With the weight M_p
+    inside, W_p = M_p N_p ends in a divide and is written once as one array, instead of M_p
+    and N_p written by two kernels and both read by the channel stage (docs/performance.md).
+    """
+    # 1/s and the normaliser are scalars when beta_n is: one per-element divide remains.
+    inv_s = 1.0 / s
+    e = jnp.exp(-jnp.abs(x) * inv_s)
+    return (weight * e) * (inv_s / jnp.tanh((0.5 * PI) * inv_s)) / jnp.square(1.0 + e)
+
+
 @jax.custom_jvp
 def trimmed_logistic(x, s):
     """Logistic density of scale s, renormalised to [-pi, pi]: e^{-|x|/s} / (s (1 + e^{-|x|/s})^2) / tanh(pi/(2s)).
@@ -46,10 +60,14 @@ def trimmed_logistic(x, s):
     d log D / dx = -sign(x) tanh(|x| / 2s) / s,
     d log D / ds = |x| tanh(|x| / 2s) / s^2 - 1/s + (pi / s^2) / sinh(pi / s).
     """
-    # 1/s and the normaliser are scalars when beta_n is: one per-element divide remains.
-    inv_s = 1.0 / s
-    e = jnp.exp(-jnp.abs(x) * inv_s)
-    return e * (inv_s / jnp.tanh((0.5 * PI) * inv_s)) / jnp.square(1.0 + e)
+    return _trimmed_logistic(x, s, 1.0)
+
+
+@jax.custom_jvp
+def weighted_trimmed_logistic(weight, x, s):
+    """weight * :func:`trimmed_logistic` (x, s) in one expression (:func:`_trimmed_logistic`:
+    why the weight goes inside), with the same written-out derivatives."""
+    return _trimmed_logistic(x, s, weight)
 
 
 def trimmed_logistic_log_partials(x, s):
@@ -74,6 +92,16 @@ def _trimmed_logistic_jvp(primals, tangents):
     return value, value * (d_x * dx + d_s * ds)
 
 
+@weighted_trimmed_logistic.defjvp
+def _weighted_trimmed_logistic_jvp(primals, tangents):
+    weight, x, s = primals
+    d_weight, dx, ds = tangents
+    density = trimmed_logistic(x, s)
+    value = weight * density
+    d_x, d_s = trimmed_logistic_log_partials(x, s)
+    return value, value * (d_x * dx + d_s * ds) + density * d_weight
+
+
 def wrapped_gaussian(x, s, *, terms: int = 2):
     """Gaussian of variance pi^2 s^2 / 3 wrapped onto [-pi, pi] (2 terms each side suffice for s <= 1)."""
     var = (PI * PI / 3.0) * s * s
@@ -85,12 +113,14 @@ def wrapped_gaussian(x, s, *, terms: int = 2):
     return norm * total
 
 
-def detector(x, s, kind: str = "logistic"):
-    """The normalised azimuthal detector D(x) of scale s, x already wrapped to [-pi, pi]."""
+def detector(x, s, kind: str = "logistic", weight=None):
+    """The normalised azimuthal detector D(x) of scale s, x already wrapped to [-pi, pi];
+    ``weight * D(x)`` if ``weight`` is given (for the logistic, formed as in :func:`_trimmed_logistic`)."""
     if kind == "logistic":
-        return trimmed_logistic(x, s)
+        return trimmed_logistic(x, s) if weight is None else weighted_trimmed_logistic(weight, x, s)
     if kind == "gaussian":
-        return wrapped_gaussian(x, s)
+        d = wrapped_gaussian(x, s)
+        return d if weight is None else weight * d
     raise ValueError(f"detector must be one of {DETECTORS}, got {kind!r}")
 
 

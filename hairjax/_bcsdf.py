@@ -57,8 +57,9 @@ def longitudinal_lobes(params: HairParams, sin_theta_o, cos_theta_o, sin_theta_i
     return lobes
 
 
-def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimuth, h, *, p_max, detector, store_rotation=True):
-    """[N_p(phi; h) for p < p_max], per sample (no channel axis).
+def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimuth, h, *, p_max, detector, store_rotation=True, weights=None):
+    """[N_p(phi; h) for p < p_max], per sample (no channel axis); [weights[p] N_p] if
+    ``weights`` is given (the near field's M_p: :func:`hairjax._azimuthal.detector`).
 
     ``azimuth``: e^{i phi} as an :class:`Azimuth` (what :func:`relative_azimuth` gives), or the
     angle phi itself (converted with cos and sin). ``store_rotation``: as ``store`` of
@@ -69,7 +70,8 @@ def azimuthal_lobes(params: HairParams, sin_theta_o, cos_theta_o, azimuth: Azimu
     ray = project(h, sin_theta_o, cos_theta_o, params.eta)
     rotation = incidence_rotation(azimuth, h, ray.cos_gamma_i, store=store_rotation)
     offsets = [lobe_offset(p, rotation, ray.sin_gamma_t, ray.cos_gamma_t) for p in range(p_max)]
-    return [azimuthal_detector(x, s, detector) for x in offsets]
+    weights = [None] * p_max if weights is None else weights
+    return [azimuthal_detector(x, s, detector, weight=w) for x, w in zip(offsets, weights)]
 
 
 def azimuthal_attenuated(params: HairParams, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector, store_rotation=True):
@@ -95,22 +97,21 @@ def combine(m_lobes, an_terms, residual: bool):
     return total
 
 
-def lobe_sum(params: HairParams, m_lobes, n_lobes, geometry, residual: bool):
-    """sum_p (M_p N_p) A_p + M_res A_res / (2 pi), channels last, from per-sample parts.
+def lobe_sum(params: HairParams, w_lobes, m_residual, geometry, residual: bool):
+    """sum_p W_p A_p + M_res A_res / (2 pi), channels last, from per-sample parts.
 
-    The lobes and the path geometry carry no channel axis; only the absorption
-    exp(-sigma_a l) is spread over sigma_a's channels (docs/performance.md: what XLA on CPU
-    writes to memory for the (..., C) loop, and why an optimisation barrier here changes
-    nothing).
+    ``w_lobes``: W_p = M_p N_p for p < p_max (:func:`azimuthal_lobes` with the M_p as
+    weights); ``m_residual``: the residual lobe's M. These and the path geometry carry no
+    channel axis; only the absorption exp(-sigma_a l) is spread over sigma_a's channels
+    (docs/performance.md: what XLA on CPU writes to memory for the (..., C) loop, and why an
+    optimisation barrier here changes nothing).
     """
-    w = [m * n for m, n in zip(m_lobes, n_lobes)]
-    w_res = m_lobes[len(n_lobes)] * (1.0 / (2.0 * PI))
     pf = absorb(geometry, params.sigma_a, channel_axis=True)
     total = 0.0
-    for p, w_p in enumerate(w):
+    for p, w_p in enumerate(w_lobes):
         total = total + w_p[..., None] * attenuation_from_factors(p, pf)
     if residual:
-        total = total + w_res[..., None] * residual_from_factors(len(w), pf)
+        total = total + (m_residual * (1.0 / (2.0 * PI)))[..., None] * residual_from_factors(len(w_lobes), pf)
     return total
 
 
@@ -182,8 +183,8 @@ CLOSED_MODEL = ("exact", "logistic")  # (longitudinal, detector) the closed-form
 def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual):
     """The near-field kernel on angles (unvalidated): plain JAX, every autodiff mode."""
     m = longitudinal_lobes(params, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal)
-    n = azimuthal_lobes(params, sin_o, cos_o, phi, h, p_max=p_max, detector=detector)
-    return lobe_sum(params, m, n, path_geometry(h, sin_o, cos_o, params.eta), residual)
+    w = azimuthal_lobes(params, sin_o, cos_o, phi, h, p_max=p_max, detector=detector, weights=m[:p_max])
+    return lobe_sum(params, w, m[p_max], path_geometry(h, sin_o, cos_o, params.eta), residual)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))

@@ -133,14 +133,14 @@ def kernel_unchecked(p, wo, wi, h, drop=()):
     else:
         m = B.longitudinal_lobes(p, so, co, si, ci, p_max=3, longitudinal="exact")
     if "N" in drop:
-        n = [azimuth.re] * 3
+        w = [m_p * azimuth.re for m_p in m[:3]]
     else:
-        n = B.azimuthal_lobes(p, so, co, azimuth, h, p_max=3, detector="logistic")
+        w = B.azimuthal_lobes(p, so, co, azimuth, h, p_max=3, detector="logistic", weights=m[:3])
     if "geometry" in drop:
         geometry = PathGeometry(0.04 + 0.1 * h * h, 0.96 - 0.1 * h * h, 2.0 - h * h)
     else:
         geometry = B.path_geometry(h, so, co, p.eta)
-    return B.lobe_sum(p, m, n, geometry, True)
+    return B.lobe_sum(p, w, m[3], geometry, True)
 
 
 def main():
