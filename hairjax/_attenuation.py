@@ -19,7 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._fresnel import fresnel_projected
+from ._fresnel import unpolarised
 from ._projection import project
 from ._safe import PI, safe_asin, safe_atan2, safe_div
 from ._validate import check_eta, check_h, check_sigma_a, check_theta
@@ -45,9 +45,9 @@ class PathGeometry(NamedTuple):
 def path_geometry(h, sin_theta, cos_theta, eta) -> PathGeometry:
     """Fresnel factors and chord length l = 2 cos(gamma_t) / cos(theta_t) of one ray."""
     ray = project(h, sin_theta, cos_theta, eta)
-    fr = fresnel_projected(ray, cos_theta, eta)
+    f, one_minus_f = unpolarised(ray, cos_theta, eta)
     length = safe_div(2.0 * eta * ray.cos_gamma_t, ray.eta_cos_theta_t)
-    return PathGeometry(fr.reflectance, fr.transmittance, length)
+    return PathGeometry(f, one_minus_f, length)
 
 
 def absorb(geometry: PathGeometry, sigma_a, *, channel_axis: bool = False) -> PathFactors:

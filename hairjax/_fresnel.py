@@ -8,14 +8,16 @@ gamma_t that Snell's law gives with eta':
     r_p = ((eta'' cos g_i - cos g_t) / (eta'' cos g_i + cos g_t))^2
 
 Multiplying each fraction through by cos(theta) (s) or sqrt(eta^2 - sin^2 theta) (p) gives
-forms without eta' in a denominator, finite at |theta| = pi/2. Transmittances 1 - r are
-computed as 4ab / (a + b)^2 rather than by subtraction, so they keep full relative precision
-near grazing incidence, where the residual lobe divides by them.
+forms without eta' in a denominator, finite at |theta| = pi/2. The unpolarised F and the
+transmittance 1 - F that the lobes use are each formed as one fraction (:func:`unpolarised`),
+1 - F from the transmittances 4ab / (a + b)^2 rather than by subtraction, so that it keeps
+full relative precision near grazing incidence, where the residual lobe divides by it.
 """
 
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._projection import ProjectedRay, project
 from ._safe import safe_div
@@ -23,46 +25,60 @@ from ._validate import check_eta, check_h, check_theta
 
 
 class Fresnel(NamedTuple):
-    """Power reflectances and transmittances for s and p polarisation."""
+    """Power reflectances for s and p polarisation."""
 
     r_s: jnp.ndarray
     r_p: jnp.ndarray
-    t_s: jnp.ndarray
-    t_p: jnp.ndarray
-
-    @property
-    def reflectance(self):
-        """Unpolarised reflectance F = (r_s + r_p) / 2."""
-        return 0.5 * (self.r_s + self.r_p)
-
-    @property
-    def transmittance(self):
-        """Unpolarised transmittance 1 - F, computed without cancellation."""
-        return 0.5 * (self.t_s + self.t_p)
 
 
-def _pair(a, b):
-    """(r, t) = (((a - b) / (a + b))^2, 4ab / (a + b)^2); r = 0, t = 1 when a = b = 0."""
-    s = a + b
-    # One reciprocal per pair (XLA on CPU writes each multiply-used divide to memory);
-    # 4ab / s^2 as (4ab / s) / s, which cannot overflow since 4ab <= s^2.
-    inv_s = safe_div(1.0, s)
-    r = jnp.square((a - b) * inv_s)
-    t = jnp.where(s > 0, (4.0 * a * b * inv_s) * inv_s, 1.0)
-    return r, t
+def _reflectance(a, b):
+    """((a - b) / (a + b))^2, 0 when a = b = 0."""
+    return jnp.square(safe_div(a - b, a + b))
 
 
 def fresnel_projected(ray: ProjectedRay, cos_theta, eta) -> Fresnel:
-    """Fresnel terms of the entry interface of ``ray`` (seed, section 3).
+    """Per-polarisation Fresnel reflectances of the entry interface of ``ray`` (seed, section 3).
 
     a_s = cos(theta) cos(g_i) [= eta' cos(theta) * cos(g_i) / eta'], b_s = eta' cos(theta) cos(g_t);
     a_p = eta'' sqrt(eta^2 - sin^2 theta) cos(g_i) = eta^2 cos(theta) cos(g_i), b_p = b_s.
     """
     a_s = cos_theta * ray.cos_gamma_i
     b = ray.eta_cos_theta_t * ray.cos_gamma_t
-    r_s, t_s = _pair(a_s, b)
-    r_p, t_p = _pair(eta * eta * a_s, b)
-    return Fresnel(r_s, r_p, t_s, t_p)
+    return Fresnel(_reflectance(a_s, b), _reflectance(eta * eta * a_s, b))
+
+
+def unpolarised(ray: ProjectedRay, cos_theta, eta):
+    """Unpolarised (F, 1 - F) = ((r_s + r_p) / 2, (t_s + t_p) / 2) of the entry interface of ``ray``.
+
+    With a_s, a_p and b as in :func:`fresnel_projected`, over the common denominator
+    D = (a_s + b)^2 (a_p + b)^2:
+
+        F     = ((a_s - b)^2 (a_p + b)^2 + (a_p - b)^2 (a_s + b)^2) / (2 D)
+        1 - F = 2 b (a_s (a_p + b)^2 + a_p (a_s + b)^2) / D
+
+    Both numerators are sums of non-negative terms, so 1 - F keeps its relative precision
+    near grazing incidence, as t does. Each ends in its one divide: XLA on CPU then writes F
+    and 1 - F as one array each for the channel stage, instead of the per-polarisation
+    factors that it recombined there (docs/performance.md).
+
+    F is homogeneous of degree 0 in (a_s, a_p, b), so all three are taken divided by eta
+    (a scalar): they are then at most 1, eta and 1, and D stays within float32 for eta up to
+    ~1e18. D is tiny only where a_s, a_p and b all are, which takes eta = 1 (float32; eta - 1 <
+    1e-10 in general) at grazing incidence. There, below sqrt of the smallest normal number
+    (so that the quotient rule's D^2 cannot underflow in a derivative), the eta = 1 limit
+    F = 0, 1 - F = 1 is taken.
+    """
+    inv_eta = 1.0 / eta
+    a = cos_theta * ray.cos_gamma_i
+    a_s, a_p = a * inv_eta, a * eta
+    b = (ray.eta_cos_theta_t * inv_eta) * ray.cos_gamma_t
+    u_s, u_p = jnp.square(a_s + b), jnp.square(a_p + b)
+    d = u_s * u_p
+    nonzero = d > np.sqrt(jnp.finfo(jnp.result_type(d)).tiny)
+    d = jnp.where(nonzero, d, 1.0)
+    f = (jnp.square(a_s - b) * u_p + jnp.square(a_p - b) * u_s) / (2.0 * d)
+    one_minus_f = jnp.where(nonzero, 2.0 * b * (a_s * u_p + a_p * u_s), 1.0) / d
+    return f, one_minus_f
 
 
 def fresnel_components(h, theta, eta):
@@ -84,5 +100,6 @@ def fresnel_components(h, theta, eta):
 
 def fresnel(h, theta, eta):
     """Unpolarised reflectance F = (r_s + r_p) / 2; arguments as :func:`fresnel_components`."""
-    r_s, r_p = fresnel_components(h, theta, eta)
-    return 0.5 * (r_s + r_p)
+    h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
+    cos_theta = jnp.cos(theta)
+    return unpolarised(project(h, jnp.sin(theta), cos_theta, eta), cos_theta, eta)[0]

@@ -42,6 +42,46 @@ def test_projected_fresnel_equals_3d_fresnel():
     np.testing.assert_allclose(np.asarray(f), 0.5 * (ref_s + ref_p), rtol=0, atol=1e-12)
 
 
+def test_unpolarised_fresnel_fractions():
+    """F and 1 - F of the lobes (each one fraction, hairjax._fresnel.unpolarised) against the
+    textbook 3D Fresnel equations, and finite with finite derivatives for any eta >= 1.
+
+    Expected values: reference.fresnel_3d(cos(theta) cos(gamma_i), eta) in float64, with
+    1 - F as (t_s + t_p) / 2 from t = 1 - r of the reference (relative, where 1 - F > 1e-6:
+    float64 1 - r keeps ~10 digits there). Then, in float32 and float64, eta from 1 to 1e15
+    at grazing theta and |h| = 1, where the form must stay within range (its terms are
+    divided by eta) and take the eta = 1 limit F = 0 where all its terms vanish.
+    """
+    from hairjax._attenuation import path_geometry
+
+    theta, h, eta, _ = _random_rays(20000)
+    sin_t, cos_t = np.sin(theta), np.cos(theta)
+    geo = path_geometry(jnp.asarray(h), jnp.asarray(sin_t), jnp.asarray(cos_t), jnp.asarray(eta))
+    ref_s, ref_p = reference.fresnel_3d(cos_t * np.sqrt(1.0 - h * h), eta)
+    np.testing.assert_allclose(np.asarray(geo.f), 0.5 * (ref_s + ref_p), rtol=0, atol=1e-12)
+    ref_t = 0.5 * ((1.0 - ref_s) + (1.0 - ref_p))
+    keep = ref_t > 1e-6
+    np.testing.assert_allclose(np.asarray(geo.one_minus_f)[keep], ref_t[keep], rtol=1e-8)
+
+    grid = np.array(np.meshgrid((-1.0, 0.3, 1.0), (0.0, 1e-7, 0.5, 1.0), (1.0, 1.0 + 1e-6, 1.55, 1e3, 1e9, 1e15), indexing="ij")).reshape(3, -1)
+    for dtype in ("float32", "float64"):
+        h, cos_theta, eta = (jnp.asarray(x, dtype) for x in grid)
+        sin_theta = jnp.sqrt(1.0 - cos_theta * cos_theta)
+
+        def parts(h, cos_theta, eta):
+            g = path_geometry(h, sin_theta, cos_theta, eta)
+            return jnp.stack([g.f, g.one_minus_f])
+
+        vals = parts(h, cos_theta, eta)
+        assert np.all(np.isfinite(vals)) and np.all((vals >= 0) & (vals <= 1 + 1e-6)), dtype
+        np.testing.assert_allclose(np.asarray(vals.sum(0)), 1.0, rtol=1e-5 if dtype == "float32" else 1e-12)
+        for k in range(3):
+            grad = jax.grad(lambda *a: jnp.sum(parts(*a)), argnums=k)(h, cos_theta, eta)
+            assert np.all(np.isfinite(grad)), (dtype, k)
+        at_one = np.asarray(eta) == 1.0
+        assert np.all(np.asarray(vals[0])[at_one] <= 1e-6), dtype  # no reflection at eta = 1
+
+
 def test_eta_prime_for_snell_eta_double_prime_only_for_parallel_fresnel():
     """Using eta'' in Snell's law (the classic mistake) is wrong by up to ~0.65 in r_p.
 
