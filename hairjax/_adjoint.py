@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from ._attenuation import absorb, attenuation_partials, path_geometry, refraction_angle, residual_partials
-from ._azimuthal import azimuthal_scale, incidence_rotation, lobe_offset, trimmed_logistic, trimmed_logistic_log_partials
+from ._azimuthal import azimuthal_scale, incidence_rotation, lobe_offset, trimmed_logistic_log_partials, weighted_trimmed_logistic
 from ._longitudinal import _log_mp_exact_parts, lobe_variance_factor, longitudinal_variance, tilted_with_derivative
 from ._params import HairParams
 from ._projection import project
@@ -61,9 +61,9 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
 
     (geo, gamma_t), (d_geo, d_gamma_t) = _with_derivative(geometry, eta)
 
-    # Longitudinal lobes M_p, their beta_m- and alpha-derivatives (d log M from the kernel's parts).
+    # Longitudinal lobes M_p, their beta_m- and alpha-derivatives as d log M (from the kernel's parts).
     v0, d_v0 = _with_derivative(longitudinal_variance, params.beta_m)
-    m, dm_beta_m, dm_alpha = [], [], []
+    m, dlog_m_beta_m, dlog_m_alpha = [], [], []
     for p in range(p_max + 1):
         factor = lobe_variance_factor(p)
         v = v0 * factor
@@ -72,26 +72,28 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
         else:  # the residual lobe is not tilted
             sin_t, cos_t, d_sin_t, d_cos_t = sin_o, cos_o, None, None
         log_m, d_v, d_cos = _log_mp_exact_parts(v, sin_i, cos_i, sin_t, cos_t)
-        m_p = jnp.exp(log_m)
-        m.append(m_p)
-        dm_beta_m.append(m_p * d_v * (factor * d_v0))
+        m.append(jnp.exp(log_m))
+        dlog_m_beta_m.append(d_v * (factor * d_v0))
         # d log M = d_cos (cos_i dcos_t) - (sin_i dsin_t) / v (the JVP of log_mp_exact).
-        dm_alpha.append(None if d_sin_t is None else m_p * (d_cos * cos_i * d_cos_t - sin_i * d_sin_t / v))
+        dlog_m_alpha.append(None if d_sin_t is None else d_cos * cos_i * d_cos_t - sin_i * d_sin_t / v)
 
-    # Azimuthal lobes N_p, their s-derivatives and their derivatives in the argument.
-    # x_p = phi - Phi_p from the kernel's own complex products (phi is an Azimuth, e^{i phi});
-    # its eta-derivative is -2 p d gamma_t / d eta (below).
+    # Lobe weights W_p = M_p N_p, formed as the forward forms them (one array each, which the
+    # custom_vjp gradient shares with the forward's values), and the log-derivatives of N_p in
+    # s and in its argument x_p = phi - Phi_p (from the kernel's own complex products; phi is an
+    # Azimuth, e^{i phi}); x_p's eta-derivative is -2 p d gamma_t / d eta (below). Every partial
+    # of W_p is W_p times a log-derivative, so N_p itself is never needed: an N_p array would
+    # have its only consumers in the final (..., 4 + C) stack, whose kernel XLA emits as one
+    # loop per column, recomputing it in each (docs/performance.md).
     s, d_s = _with_derivative(azimuthal_scale, params.beta_n)
     ray = project(h, sin_o, cos_o, eta)
-    n, dn_s, dn_x = [], [], []
+    w, dlog_n_s, dlog_n_x = [], [], []
     rotation = incidence_rotation(phi, h, ray.cos_gamma_i)
     for p in range(p_max):
         x = lobe_offset(p, rotation, ray.sin_gamma_t, ray.cos_gamma_t)
-        n_p = trimmed_logistic(x, s)
+        w.append(weighted_trimmed_logistic(m[p], x, s))
         d_log_x, d_log_s = trimmed_logistic_log_partials(x, s)
-        n.append(n_p)
-        dn_s.append(n_p * d_log_s * d_s)
-        dn_x.append(n_p * d_log_x)
+        dlog_n_s.append(d_log_s * d_s)
+        dlog_n_x.append(d_log_x)
 
     # Channel stage, one channel at a time on per-sample arrays: S_c = sum_p W_p A_p(T_c), and
     # the channel sums of g_c dS_c / d(F, 1 - F, x = sigma_c l) that the chain rule needs.
@@ -100,7 +102,7 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     # expensive per-sample producer: array accesses per pair at 2^15 pairs (float32), when this
     # was written, 407 -> 339 (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp
     # gradient); 3-10 % faster in most interleaved rounds (docs/performance.md).
-    w = [m[p] * n[p] for p in range(p_max)] + ([m[p_max] * (1.0 / (2.0 * PI))] if residual else [])
+    w = w + ([m[p_max] * (1.0 / (2.0 * PI))] if residual else [])
     channels = jnp.shape(sigma_a)[-1]
     shape = jnp.broadcast_shapes(jnp.shape(w[0]), jnp.shape(sigma_a)[:-1])
     g = jnp.broadcast_to(g, shape + (channels,))
@@ -123,11 +125,11 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     # Chain each per-sample partial to its parameter.
     c_eta = g_f * d_geo.f + g_one_minus_f * d_geo.one_minus_f + g_length * d_geo.length
     for p in range(1, p_max):  # dPhi_p / d eta = 2 p d gamma_t; N_p depends on phi - Phi_p
-        c_eta = c_eta - g_w[p] * m[p] * dn_x[p] * (2.0 * p) * d_gamma_t
-    weight_n = n + [1.0 / (2.0 * PI)]  # dW/dM: N_p, or 1 / (2 pi) for the residual
-    c_beta_m = sum(g_w[p] * weight_n[p] * dm_beta_m[p] for p in range(len(w)))
-    c_alpha = sum(g_w[p] * n[p] * dm_alpha[p] for p in range(p_max) if dm_alpha[p] is not None)
-    c_beta_n = sum(g_w[p] * m[p] * dn_s[p] for p in range(p_max))
+        c_eta = c_eta - g_w[p] * w[p] * dlog_n_x[p] * (2.0 * p) * d_gamma_t
+    # dW_p = W_p (d log M_p + d log N_p); the residual's W is M / (2 pi).
+    c_beta_m = sum(g_w[p] * w[p] * dlog_m_beta_m[p] for p in range(len(w)))
+    c_alpha = sum(g_w[p] * w[p] * dlog_m_alpha[p] for p in range(p_max) if dlog_m_alpha[p] is not None)
+    c_beta_n = sum(g_w[p] * w[p] * dlog_n_s[p] for p in range(p_max))
 
     scalars = (params.eta, params.beta_m, params.beta_n, params.alpha)
     contributions = [jnp.broadcast_to(c, shape) for c in (c_eta, c_beta_m, c_beta_n, c_alpha)]
