@@ -4,8 +4,10 @@ XLA on CPU writes a kernel's shared intermediates to memory (~25 arrays per eval
 :func:`hairjax.bcsdf`, ~130 for its autodiff gradient). One call on 1e6 direction pairs makes
 those arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the
 call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^15 (gradient), each
-call's arrays stay in cache, and both cores still share every call (XLA splits each fusion
-in two); measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster (docs/performance.md). A
+call's arrays stay in cache; measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster
+(docs/performance.md). Both cores share every call: XLA's CPU runtime runs each kernel on
+one thread and independent kernels side by side, and the forward's calls are made of
+independent sub-blocks so that there always are some (``FORWARD_BLOCK`` below). A
 ``lax.map`` over chunks inside one program does not do this: XLA runs a loop body on one
 core. The calls are compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU,
 reductions kept in XLA) unless ``compiler_options`` says otherwise. Their input checks are
@@ -33,6 +35,14 @@ from . import _compile, _validate
 # autodiff 5-13 % slower (experiments/benchmarks/bench_gradient_chunks.py, 2026-12-18).
 FORWARD_CHUNK = 1 << 18
 GRADIENT_CHUNK = 1 << 15
+# XLA's CPU runtime runs each kernel on one thread, and two independent kernels at a time.
+# One bcsdf call is a chain whose first kernels (decoding the directions) and last (the
+# channel stage) have nothing to run beside them, so one core idles there. A call made of
+# independent sub-blocks of 2^16 samples (at most 4) keeps both busy: chunked forward at 2^20
+# pairs -1.5 ns per pair (~6 %), faster in 57 of 80 interleaved rounds, for ~3x the compile
+# time of the call (docs/performance.md). Accelerators get one block.
+FORWARD_BLOCK = 1 << 16
+FORWARD_BLOCKS = 4
 
 
 def _default_chunk(float32_chunk, arrays):
@@ -59,12 +69,12 @@ def _deferred_value_and_grad(loss):
     return jax.value_and_grad(_validate.deferred(loss), has_aux=True)
 
 
-def _cached(cache, fn, make, options):
-    """``_compile.jit(make(fn), options)`` once per function object and options, so repeated
-    calls reuse its executables."""
+def _cached(cache, fn, make, options, variant=None):
+    """``_compile.jit(make(fn), options)`` once per function object, options and ``variant``
+    (what else ``make`` depends on), so repeated calls reuse its executables."""
     if options is None:
         options = _compile.compiler_options()
-    key = tuple(sorted(options.items())) if isinstance(options, dict) else options
+    key = (variant, tuple(sorted(options.items())) if isinstance(options, dict) else options)
     try:
         return cache[fn][key]
     except (KeyError, TypeError):  # TypeError: not weak-referenceable (used uncached) or bad options
@@ -110,7 +120,32 @@ def _split(arrays, chunk):
     return n, [tuple(a[i:i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
 
 
-def chunked(fn, *, chunk=None, compiler_options=None):
+def _block_count(n, blocks):
+    """Independent sub-blocks in one call of ``n`` samples (``blocks=None``: the default above)."""
+    if blocks is None:
+        if jax.default_backend() != "cpu":
+            return 1
+        return int(min(FORWARD_BLOCKS, max(1, n // FORWARD_BLOCK)))
+    return int(min(blocks, max(n, 1)))
+
+
+def _in_blocks(fn, blocks):
+    """``fn`` on consecutive static slices of the per-sample arguments (``_block_count`` of
+    them), as a tuple of outputs: independent kernels that XLA may run side by side. Not
+    concatenated here, which would join the blocks' last kernels into one (the caller
+    concatenates every call's outputs once)."""
+
+    def run(params, *arrays):
+        n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
+        k = _block_count(n, blocks)
+        bounds = [n * i // k for i in range(k + 1)]
+        cut = lambda a, lo, hi: a[lo:hi] if jnp.ndim(a) > 0 else a  # noqa: E731 - scalars go to every block
+        return tuple(fn(params, *(cut(a, lo, hi) for a in arrays)) for lo, hi in zip(bounds[:-1], bounds[1:]))
+
+    return run
+
+
+def chunked(fn, *, chunk=None, blocks=None, compiler_options=None):
     """``fn(params, *arrays)`` evaluated over the leading axis of ``arrays`` in compiled chunks.
 
     ``fn`` maps per-sample arrays (leading axis = samples; scalars are passed to every chunk)
@@ -119,15 +154,20 @@ def chunked(fn, *, chunk=None, compiler_options=None):
     chunks of ``chunk`` samples (the last one shorter, compiled once more) are evaluated by
     one jitted call each and concatenated. ``chunk=None``: 2^18 pairs in float32, 2^17 in
     float64 (the intermediates of one call then fit this CPU's 32 MB L3 cache).
-    ``compiler_options``: the XLA options of the compiled calls; ``None`` for
-    :func:`hairjax.compiler_options` (512-bit vectors on CPU), ``{}`` for XLA's defaults.
+    ``blocks``: each call evaluates ``fn`` on this many independent consecutive sub-blocks of
+    its chunk; ``None``: on CPU one per 2^16 samples, at most 4 (so that both cores stay busy;
+    module doc), elsewhere 1. ``compiler_options``: the XLA options of the compiled calls;
+    ``None`` for :func:`hairjax.compiler_options` (512-bit vectors on CPU), ``{}`` for XLA's
+    defaults.
     """
+    if blocks is not None and (not isinstance(blocks, (int, np.integer)) or isinstance(blocks, bool) or blocks < 1):
+        raise ValueError(f"blocks must be None or an int >= 1, got {blocks!r}")
 
     def run(params, *arrays):
         _, parts = _split(arrays, _default_chunk(FORWARD_CHUNK, arrays) if chunk is None else chunk)
-        f = _cached(_jitted, fn, _validate.deferred, compiler_options)
+        f = _cached(_jitted, fn, lambda g: _validate.deferred(_in_blocks(g, blocks)), compiler_options, variant=blocks)
         results = [f(params, *part) for part in parts]
-        out = jnp.concatenate([r for r, _ in results], axis=0)
+        out = jnp.concatenate([o for r, _ in results for o in r], axis=0)
         _validate.raise_failed([failed for _, failed in results], _rerun_checked(_jitted_checked, fn, lambda g: g, compiler_options, params, parts))
         return out
 

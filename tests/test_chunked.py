@@ -39,6 +39,29 @@ def test_chunked_values_equal_one_call_including_a_short_last_chunk():
                                hairjax.bcsdf(PARAMS, wo, wi, 0.4), rtol=1e-10)
 
 
+def test_chunked_sub_blocks_give_the_same_values_and_errors():
+    """Calls made of independent sub-blocks (``blocks``) equal the direct call, a bad sample in
+    a later block of a later chunk raises the kernel's own error, and the default block count
+    follows the chunk's length (one per 2^16 samples on CPU, at most 4). Expected values: the
+    unchunked call; the block counts from the rule in hairjax._chunked."""
+    from hairjax import _chunked
+
+    wo, wi, h = _pairs(1000, seed=3)
+    direct = hairjax.bcsdf(PARAMS, wo, wi, h)
+    for blocks in (3, 4):  # 3 chunks of 300 (blocks of 75 or 100) and one of 100
+        out = hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=blocks)(PARAMS, wo, wi, h)
+        np.testing.assert_allclose(out, direct, rtol=1e-10, atol=0)
+    np.testing.assert_allclose(hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=4)(PARAMS, wo, wi, 0.4),
+                               hairjax.bcsdf(PARAMS, wo, wi, 0.4), rtol=1e-10)
+    with pytest.raises(Exception, match="h must be finite and in"):
+        hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=4)(PARAMS, wo, wi, h.at[550].set(2.0))
+    for bad in (0, True, 2.0):
+        with pytest.raises(ValueError, match="blocks must be None or an int >= 1"):
+            hairjax.chunked(hairjax.bcsdf, blocks=bad)
+    assert [_chunked._block_count(n, None) for n in (1000, 1 << 16, 1 << 17, 3 << 16, 1 << 18, 1 << 20)] == [1, 1, 2, 3, 4, 4]
+    assert _chunked._block_count(2, 4) == 2
+
+
 def test_chunked_value_and_grad_equals_the_full_gradient():
     wo, wi, h = _pairs(700, seed=1)
     target = 0.9 * hairjax.bcsdf(PARAMS, wo, wi, h)
