@@ -38,11 +38,13 @@ GRADIENT_CHUNK = 1 << 15
 # XLA's CPU runtime runs each kernel on one thread, and two independent kernels at a time.
 # One bcsdf call is a chain whose first kernels (decoding the directions) and last (the
 # channel stage) have nothing to run beside them, so one core idles there. A call made of
-# independent sub-blocks of 2^16 samples (at most 4) keeps both busy: chunked forward at 2^20
-# pairs -1.5 ns per pair (~6 %), faster in 57 of 80 interleaved rounds, for ~3x the compile
-# time of the call (docs/performance.md). Accelerators get one block.
+# independent sub-blocks of 2^16 samples (at most 4) keeps both busy: chunked forward -0.4 to
+# -1.5 ns per pair (2-7 %) in five interleaved A/Bs at 1e6 and 2^20 pairs, for about twice the
+# time of the first call (3.2 s against 1.5 s, compiling; docs/performance.md). Accelerators
+# get one block.
 FORWARD_BLOCK = 1 << 16
 FORWARD_BLOCKS = 4
+_BLOCK_ALIGN = 256
 
 
 def _default_chunk(float32_chunk, arrays):
@@ -138,7 +140,10 @@ def _in_blocks(fn, blocks):
     def run(params, *arrays):
         n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
         k = _block_count(n, blocks)
-        bounds = [n * i // k for i in range(k + 1)]
+        # Blocks start at multiples of _BLOCK_ALIGN samples: a slice at any other offset made
+        # XLA's kernels 5x slower (75 against 15 ns per pair for 3 blocks of ~65541 pairs).
+        size = -(-n // (k * _BLOCK_ALIGN)) * _BLOCK_ALIGN if n >= k * _BLOCK_ALIGN else -(-n // k)
+        bounds = sorted({min(n, i * size) for i in range(k)} | {n})
         cut = lambda a, lo, hi: a[lo:hi] if jnp.ndim(a) > 0 else a  # noqa: E731 - scalars go to every block
         return tuple(fn(params, *(cut(a, lo, hi) for a in arrays)) for lo, hi in zip(bounds[:-1], bounds[1:]))
 
