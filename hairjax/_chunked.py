@@ -142,8 +142,10 @@ def _in_blocks(fn, blocks):
         k = _block_count(n, blocks)
         # Blocks start at multiples of _BLOCK_ALIGN samples: a slice at any other offset made
         # XLA's kernels 5x slower (75 against 15 ns per pair for 3 blocks of ~65541 pairs).
-        size = -(-n // (k * _BLOCK_ALIGN)) * _BLOCK_ALIGN if n >= k * _BLOCK_ALIGN else -(-n // k)
-        bounds = sorted({min(n, i * size) for i in range(k)} | {n})
+        size = -(-n // k)
+        if n >= k * _BLOCK_ALIGN:
+            size = -(-size // _BLOCK_ALIGN) * _BLOCK_ALIGN
+        bounds = [*range(0, n, size), n]
         cut = lambda a, lo, hi: a[lo:hi] if jnp.ndim(a) > 0 else a  # noqa: E731 - scalars go to every block
         return tuple(fn(params, *(cut(a, lo, hi) for a in arrays)) for lo, hi in zip(bounds[:-1], bounds[1:]))
 

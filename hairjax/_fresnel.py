@@ -81,6 +81,13 @@ def unpolarised(ray: ProjectedRay, cos_theta, eta):
     return f, one_minus_f
 
 
+def _validated_ray(h, theta, eta):
+    """(ray, cos(theta), eta) of the public functions' checked (h, theta, eta)."""
+    h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
+    cos_theta = jnp.cos(theta)
+    return project(h, jnp.sin(theta), cos_theta, eta), cos_theta, eta
+
+
 def fresnel_components(h, theta, eta):
     """Power reflectances (r_s, r_p) of a ray hitting a fiber, computed in the projected plane.
 
@@ -92,14 +99,10 @@ def fresnel_components(h, theta, eta):
     Returns (r_s, r_p), perpendicular and parallel, equal to the 3D Fresnel reflectances at
     the true incidence angle cos(theta_3d) = cos(theta) cos(gamma_i) (seed, section 3).
     """
-    h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
-    sin_theta, cos_theta = jnp.sin(theta), jnp.cos(theta)
-    fr = fresnel_projected(project(h, sin_theta, cos_theta, eta), cos_theta, eta)
+    fr = fresnel_projected(*_validated_ray(h, theta, eta))
     return fr.r_s, fr.r_p
 
 
 def fresnel(h, theta, eta):
     """Unpolarised reflectance F = (r_s + r_p) / 2; arguments as :func:`fresnel_components`."""
-    h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
-    cos_theta = jnp.cos(theta)
-    return unpolarised(project(h, jnp.sin(theta), cos_theta, eta), cos_theta, eta)[0]
+    return unpolarised(*_validated_ray(h, theta, eta))[0]

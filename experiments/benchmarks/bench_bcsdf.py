@@ -114,8 +114,9 @@ def hair_params(dtype):
     )
 
 
-def best_time(fn, reps):
-    fn()  # warm-up
+def best_time(fn, reps, warm_up=True):
+    if warm_up:
+        fn()
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -336,12 +337,7 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
                 # just before it (the other runtime's worker threads spin for a while after their
                 # work, and a cold call is slower). In two trial runs with single calls the
                 # per-round forward ratio spread over 0.22-2.77. The repeats keep each side warm.
-                best = np.inf
-                for _ in range(3):
-                    t0 = time.perf_counter()
-                    f()
-                    best = min(best, time.perf_counter() - t0)
-                ts[k].append(best)
+                ts[k].append(best_time(f, 3, warm_up=False))
         # Each side alone again, back to back as in the rows above, for comparison.
         alone = {k: best_time(calls[k], 5) / n * 1e9 for k in ("mitsuba forward", "hairjax forward")}
     ts = {k: np.asarray(v) / n * 1e9 for k, v in ts.items()}
