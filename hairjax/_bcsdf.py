@@ -26,7 +26,7 @@ from ._longitudinal import BESSEL_MODES, TILT_MULTIPLE, gaussian_mp, lobe_varian
 from ._params import HairParams, params_rules
 from ._projection import project
 from ._safe import PI, safe_atan2, safe_sqrt
-from ._validate import checked, direction_rule, h_rule
+from ._validate import checked, direction_rule, flag_failed_direction, h_rule
 
 LONGITUDINAL = BESSEL_MODES + ("gaussian",)
 
@@ -115,34 +115,43 @@ def lobe_sum(params: HairParams, w_lobes, m_residual, geometry, residual: bool):
     return total
 
 
-def direction_inclination(w):
-    """sin(theta), cos(theta) and |w| of directions in pbrt's frame (sin theta = w.x / |w|).
+def direction_inclination(w, flag=False):
+    """sin(theta), cos(theta) of directions in pbrt's frame (sin theta = w.x / |w|).
 
-    cos(theta) = sqrt(w.y^2 + w.z^2) / |w| rather than sqrt(1 - sin^2): the latter loses all
-    but a few bits near grazing in float32 (2 % error in cos at theta = 89.9 deg). Dividing
-    by |w| makes sin^2 + cos^2 = 1 to rounding for any direction the validation accepts
-    (unit to 1e-3). It is also what makes sin and cos contiguous arrays: XLA on CPU writes a
-    divide with several consumers to memory once, where a bare w.x would be re-read from
-    the (..., 3) input, strided, by every fusion that needs sin theta (~10 % of the forward;
-    docs/performance.md). |w| (a sqrt, written once) is what the unit-length rule reads.
+    cos(theta) = sqrt((w.y^2 + w.z^2) / |w|^2) rather than sqrt(1 - sin^2): the latter loses
+    all but a few bits near grazing in float32 (2 % error in cos at theta = 89.9 deg).
+    Normalising by |w| makes sin^2 + cos^2 = 1 to rounding for any direction the validation
+    accepts (unit to 1e-3). sin and cos share no expensive op (x / sqrt(|w|^2) and the sqrt
+    of a quotient): XLA on CPU then computes each in one kernel from w, where a shared |w|
+    would be written as an array and read back by both (docs/performance.md).
+
+    ``flag``: cos(theta) is NaN where w fails the unit-length check
+    (:func:`hairjax._validate.flag_failed_direction`; the validation reads it).
     """
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     rho2 = y * y + z * z
-    norm = safe_sqrt(x * x + rho2)
-    safe_norm = jnp.where(norm > 0, norm, 1.0)
-    sin_theta = jnp.clip(x / safe_norm, -1.0, 1.0)
-    cos_theta = jnp.minimum(safe_sqrt(rho2) / safe_norm, 1.0)
+    norm2 = x * x + rho2
+    nonzero = norm2 > 0
+    safe_norm2 = jnp.where(nonzero, norm2, 1.0)
+    # The select between sqrt and divide also keeps XLA from rewriting x / sqrt(.) as
+    # x * rsqrt(.), a product its consumers would recompute from w (re-reading it).
+    sin_theta = jnp.clip(x / jnp.where(nonzero, jnp.sqrt(safe_norm2), 1.0), -1.0, 1.0)
+    cos2 = rho2 / safe_norm2
+    if flag:
+        cos2 = flag_failed_direction(cos2, norm2)
+    cos_theta = jnp.minimum(safe_sqrt(cos2), 1.0)
     # Below eps^2 the direction is along the axis to working precision: take cos = 0 exactly,
     # so that derivatives like 1 / cos^2 (at eta = 1) cannot overflow (float32).
     tiny = jnp.finfo(jnp.result_type(cos_theta)).eps ** 2
-    cos_theta = jnp.where(cos_theta > tiny, cos_theta, 0.0)
-    return sin_theta, cos_theta, norm
+    # (Written as a select of 0 where cos <= tiny, so that a flag's NaN passes through.)
+    cos_theta = jnp.where(cos_theta <= tiny, 0.0, cos_theta)
+    return sin_theta, cos_theta
 
 
 def direction_angles(w):
     """sin(theta), cos(theta), phi of directions in pbrt's frame (:func:`direction_inclination`,
     phi = atan2(w.z, w.y))."""
-    sin_theta, cos_theta, _ = direction_inclination(w)
+    sin_theta, cos_theta = direction_inclination(w)
     return sin_theta, cos_theta, safe_atan2(w[..., 2], w[..., 1])
 
 
@@ -165,11 +174,11 @@ def relative_azimuth(wo, wi) -> Azimuth:
 def _prepare(params, wo, wi, h=None):
     """Angles of both directions, and the validation rules of every input (applied to the result)."""
     wo, wi = jnp.asarray(wo), jnp.asarray(wi)
-    sin_o, cos_o, norm_o = direction_inclination(wo)
-    sin_i, cos_i, norm_i = direction_inclination(wi)
-    # The unit-length rules read |w| from the decode rather than wo and wi again (3 fewer
-    # array reads per direction in the forward's validation kernel; docs/performance.md).
-    rules = params_rules(params) + [direction_rule(wo, "wo", norm_o), direction_rule(wi, "wi", norm_i)]
+    # cos theta carries the unit-length check (NaN where it fails), so that the validation
+    # reads it rather than wo and wi again; values are returned only when the check passes.
+    sin_o, cos_o = direction_inclination(wo, flag=True)
+    sin_i, cos_i = direction_inclination(wi, flag=True)
+    rules = params_rules(params) + [direction_rule(wo, "wo", cos_o), direction_rule(wi, "wi", cos_i)]
     if h is not None:
         h = jnp.asarray(h)
         rules.append(h_rule(h))

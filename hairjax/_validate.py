@@ -95,22 +95,37 @@ beta_rule = range_rule(BETA)
 finite_rule = range_rule(FINITE)
 
 
-def direction_rule(w, name, norm=None):
+def unit_length_fails(norm2):
+    """Where |w|^2 = ``norm2`` fails the unit-length rule (|w| = 1 to 1e-3, i.e. |w|^2 to 2e-3),
+    NaN and Inf included: the elementwise predicate of :func:`direction_rule`."""
+    return ~(jnp.abs(norm2 - 1.0) <= 2e-3)
+
+
+def flag_failed_direction(value, norm2):
+    """``value`` with NaN where ``norm2`` = |w|^2 fails :func:`unit_length_fails`.
+
+    For an array of the direction's decode that the kernels read anyway: it then carries the
+    check, and the validation reads it instead of w (:func:`direction_rule` with ``flagged``;
+    3 fewer array reads per direction, and no |w| array; docs/performance.md). Apply it
+    before an expensive op of the decode (a sqrt), not after: XLA on CPU copies a cheap
+    select into every consumer kernel, each of which would then read w again.
+    """
+    return jnp.where(unit_length_fails(norm2), jnp.nan, value)
+
+
+def direction_rule(w, name, flagged=None):
     """A direction: finite, last axis of length 3, unit length to 1e-3 (|w|^2 to 2e-3).
 
-    ``norm``: |w| if the caller has it already (a NaN or Inf in w makes it NaN or Inf, which
-    the rule rejects as it would w itself).
+    ``flagged``: a decode of w made with :func:`flag_failed_direction` (NaN exactly where w
+    fails), read instead of w.
     """
     if w.ndim < 1 or w.shape[-1] != 3:
         raise ValueError(f"{name} must have a trailing axis of length 3, got shape {w.shape}")
-    if norm is not None:
-        # The barrier keeps XLA's simplifier from turning sqrt(s)^2 back into s, which would
-        # re-read w (the point of passing |w|).
-        norm = jax.lax.optimization_barrier(norm)
-        norm2 = norm * norm
+    if flagged is not None:
+        bad = jnp.isnan(flagged)
     else:  # written out rather than jnp.sum: a reduction would be its own kernel and array
-        norm2 = w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1] + w[..., 2] * w[..., 2]
-    return ~(jnp.abs(norm2 - 1.0) <= 2e-3), _message(name, "a finite unit vector (|w| = 1 to 1e-3)")
+        bad = unit_length_fails(w[..., 0] * w[..., 0] + w[..., 1] * w[..., 1] + w[..., 2] * w[..., 2])
+    return bad, _message(name, "a finite unit vector (|w| = 1 to 1e-3)")
 
 
 def unit_interval_rule(u, name):

@@ -329,7 +329,8 @@ def test_new_parameter_values_do_not_recompile():
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_direction_rule_reads_the_decoded_length(dtype):
-    """The unit-length rule of wo and wi reads |w| from the direction decode (docs/performance.md).
+    """The unit-length rule of wo and wi reads the decode's cos theta, NaN where |w| fails
+    (hairjax._validate.flag_failed_direction; docs/performance.md), not w again.
     Expected, from the documented rule (|w|^2 within 2e-3 of 1): lengths 1 +- 0.9e-3 pass,
     1 +- 1.1e-3, 0, NaN and Inf components fail with a message naming the argument."""
     wo, wi = _direction(0.3, 0.0).astype(dtype), _direction(-0.3, 2.0).astype(dtype)
