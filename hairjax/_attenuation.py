@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from ._fresnel import unpolarised
 from ._projection import project
-from ._safe import PI, safe_asin, safe_atan2, safe_div
+from ._safe import PI, div_by_nonnegative, safe_asin, safe_atan2, safe_div
 from ._validate import check_eta, check_h, check_sigma_a, check_theta
 
 
@@ -46,7 +46,7 @@ def path_geometry(h, sin_theta, cos_theta, eta) -> PathGeometry:
     """Fresnel factors and chord length l = 2 cos(gamma_t) / cos(theta_t) of one ray."""
     ray = project(h, sin_theta, cos_theta, eta)
     f, one_minus_f = unpolarised(ray, cos_theta, eta)
-    length = safe_div(2.0 * eta * ray.cos_gamma_t, ray.eta_cos_theta_t)
+    length = div_by_nonnegative(2.0 * eta * ray.cos_gamma_t, ray.eta_cos_theta_t)
     return PathGeometry(f, one_minus_f, length)
 
 

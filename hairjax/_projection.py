@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._safe import safe_div, safe_sqrt
+from ._safe import div_by_nonnegative, safe_sqrt
 from ._validate import check_eta, check_theta
 
 
@@ -72,6 +72,6 @@ def project(h, sin_theta, cos_theta, eta):
     # grazing (cos theta -> 0) with eta -> 1, and consistent with the cos_theta given.
     eta_cos_theta_t = safe_sqrt((eta - 1.0) * (eta + 1.0) + cos_theta * cos_theta)
     cos_gamma_i = safe_sqrt(1.0 - h * h)
-    sin_gamma_t = safe_div(h * cos_theta, eta_cos_theta_t)
+    sin_gamma_t = div_by_nonnegative(h * cos_theta, eta_cos_theta_t)
     cos_gamma_t = safe_sqrt(1.0 - sin_gamma_t * sin_gamma_t)
     return ProjectedRay(cos_gamma_i, sin_gamma_t, cos_gamma_t, eta_cos_theta_t)

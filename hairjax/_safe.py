@@ -51,6 +51,30 @@ def safe_div(a, b):
     return jnp.where(nonzero, a, 0.0) / jnp.where(nonzero, b, 1.0)
 
 
+def _divisor_floor(b):
+    return float(np.sqrt(np.finfo(jnp.result_type(b)).tiny))
+
+
+@jax.custom_jvp
+def div_by_nonnegative(a, b):
+    """a / b for b that is 0 or at least sqrt(finfo.tiny), and 0 where b = 0 (finite gradients).
+
+    The divisor is guarded by max(b, sqrt(tiny)), exact on that domain: a cheap op that XLA
+    copies into each kernel that divides, where :func:`safe_div`'s select of the divisor
+    became a kernel and an array of its own (docs/performance.md). The derivative is written
+    out and masked where b = 0: autodiff of the max form would carry a cotangent times
+    1 / sqrt(tiny)^2 (an overflow in float32) into a product with 0 there.
+    """
+    return jnp.where(b > 0, a, 0.0) / jnp.maximum(b, _divisor_floor(b))
+
+
+@div_by_nonnegative.defjvp
+def _div_by_nonnegative_jvp(primals, tangents):
+    (a, b), (da, db) = primals, tangents
+    q = div_by_nonnegative(a, b)
+    return q, jnp.where(b > 0, da - q * db, 0.0) / jnp.maximum(b, _divisor_floor(b))
+
+
 @functools.lru_cache(maxsize=None)
 def _atan_coefficients(degree: int):
     """Coefficients c_k of atan(u) / u ~ sum_k c_k z^k, z = u^2, on |u| <= tan(pi/8).

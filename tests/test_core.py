@@ -259,3 +259,30 @@ def test_safe_sqrt_and_safe_div_values_and_derivatives(dtype):
     np.testing.assert_allclose(np.asarray(db), [-0.75, 0.0, -5.0 / 16.0])
     h = jax.vmap(jax.hessian(safe_div, argnums=(0, 1)))(a, b)
     assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(h))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_div_by_nonnegative_values_and_derivatives(dtype):
+    """div_by_nonnegative(a, b) (hairjax/_safe.py): a / b for b = 0 or b >= sqrt(finfo.tiny),
+    0 where b = 0. Expected values are the quotients themselves (a / b, -a / b^2 for the
+    derivatives) and 0 at b = 0; the case that made autodiff of the plain max-guarded form
+    NaN is a large cotangent at b = 0 (g / sqrt(tiny)^2 overflows float32, then times 0),
+    which the projection meets at eta = 1 along the fiber axis."""
+    from hairjax._safe import div_by_nonnegative
+
+    floor = float(np.sqrt(np.finfo(dtype).tiny))
+    a = jnp.asarray([3.0, 0.0, 5.0, 2.0, -1.0], dtype)
+    b = jnp.asarray([2.0, 0.0, 0.0, floor, 1e6], dtype)
+    an, bn = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    positive = bn > 0
+    quotient = np.where(positive, an / np.where(positive, bn, 1.0), 0.0)
+    np.testing.assert_allclose(np.asarray(div_by_nonnegative(a, b), np.float64), quotient, rtol=1e-6)
+    expected_da = np.where(positive, 1.0 / np.where(positive, bn, 1.0), 0.0)
+    expected_db = np.where(positive, -quotient / np.where(positive, bn, 1.0), 0.0)
+    for mode in (jax.grad, jax.jacfwd):
+        da, db = jax.vmap(mode(div_by_nonnegative, argnums=(0, 1)))(a, b)
+        np.testing.assert_allclose(np.asarray(da, np.float64), expected_da, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(db, np.float64), expected_db, rtol=1e-6)
+    g = jax.grad(lambda u, v: jnp.sum(jnp.asarray(1e30, dtype) * div_by_nonnegative(u, v)), argnums=(0, 1))(a[1:3], b[1:3])
+    np.testing.assert_array_equal(np.asarray(g[0]), 0.0)
+    np.testing.assert_array_equal(np.asarray(g[1]), 0.0)
