@@ -3,11 +3,11 @@
 XLA on CPU writes a kernel's shared intermediates to memory (~25 arrays per evaluation for
 :func:`hairjax.bcsdf`, ~130 for its autodiff gradient). One call on 1e6 direction pairs makes
 those arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the
-call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^15 (gradient), each
+call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^16 (gradient), each
 call's arrays stay in cache; measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster
 (docs/performance.md). Both cores share every call: XLA's CPU runtime runs each kernel on
-one thread and independent kernels side by side, and the forward's calls are made of
-independent sub-blocks so that there always are some (``FORWARD_BLOCK`` below). A
+one thread and independent kernels side by side, and each call is made of independent
+sub-blocks so that there always are some (``FORWARD_BLOCK``, ``GRADIENT_BLOCK`` below). A
 ``lax.map`` over chunks inside one program does not do this: XLA runs a loop body on one
 core. The calls are compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU,
 reductions kept in XLA) unless ``compiler_options`` says otherwise. Their input checks are
@@ -21,6 +21,7 @@ These drivers are for eager use (outside ``jit``): they dispatch one compiled ca
 Inside your own ``jit`` or ``grad``, call the function directly.
 """
 
+import functools
 import weakref
 
 import jax
@@ -31,10 +32,11 @@ from . import _compile, _validate
 
 # Sized so that one call's intermediates fit the 32 MB L3 cache: ~25 arrays per pair forward
 # (2^18 float32 pairs = 26 MB), ~130 for the autodiff gradient (2^15 pairs = 17 MB); halved for
-# float64. The closed-form adjoint (~50 arrays) measured 20-25 % faster at 2^15 than at 2^16,
-# autodiff 5-13 % slower (experiments/benchmarks/bench_gradient_chunks.py, 2026-12-18).
+# float64. The closed-form adjoint (~50 arrays) measured 20-25 % faster in blocks of 2^15 than
+# of 2^16, autodiff 5-13 % slower (experiments/benchmarks/bench_gradient_chunks.py,
+# 2026-12-18). A gradient call takes two such blocks (below).
 FORWARD_CHUNK = 1 << 18
-GRADIENT_CHUNK = 1 << 15
+GRADIENT_CHUNK = 1 << 16
 # XLA's CPU runtime runs each kernel on one thread, and two independent kernels at a time.
 # One bcsdf call is a chain whose first kernels (decoding the directions) and last (the
 # channel stage) have nothing to run beside them, so one core idles there. A call made of
@@ -44,6 +46,11 @@ GRADIENT_CHUNK = 1 << 15
 # get one block.
 FORWARD_BLOCK = 1 << 16
 FORWARD_BLOCKS = 4
+# The gradient's calls likewise: one value_and_grad per block of 2^15 samples (2^14 in
+# float64), summed in the call. Against one 2^15-pair block per call, 1e6 pairs, closed-form
+# gradient: -7.7 ns per pair (18 of 20 interleaved rounds; docs/performance.md).
+GRADIENT_BLOCK = 1 << 15
+GRADIENT_BLOCKS = 2
 _BLOCK_ALIGN = 256
 
 
@@ -122,13 +129,32 @@ def _split(arrays, chunk):
     return n, [tuple(a[i:i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
 
 
-def _block_count(n, blocks):
-    """Independent sub-blocks in one call of ``n`` samples (``blocks=None``: the default above)."""
+def _check_blocks(blocks):
+    if blocks is not None and (not isinstance(blocks, (int, np.integer)) or isinstance(blocks, bool) or blocks < 1):
+        raise ValueError(f"blocks must be None or an int >= 1, got {blocks!r}")
+
+
+def _block_count(n, blocks, block=FORWARD_BLOCK, most=FORWARD_BLOCKS):
+    """Independent sub-blocks in one call of ``n`` samples (``blocks=None``: one per ``block``
+    samples, at most ``most``, on CPU; one elsewhere)."""
     if blocks is None:
         if jax.default_backend() != "cpu":
             return 1
-        return int(min(FORWARD_BLOCKS, max(1, n // FORWARD_BLOCK)))
+        return int(min(most, max(1, n // block)))
     return int(min(blocks, max(n, 1)))
+
+
+def _block_slices(arrays, k):
+    """The per-sample ``arrays`` cut into ``k`` consecutive blocks (scalars go to every block)."""
+    n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
+    # Blocks start at multiples of _BLOCK_ALIGN samples: a slice at any other offset made
+    # XLA's kernels 5x slower (75 against 15 ns per pair for 3 blocks of ~65541 pairs).
+    size = -(-n // k)
+    if n >= k * _BLOCK_ALIGN:
+        size = -(-size // _BLOCK_ALIGN) * _BLOCK_ALIGN
+    bounds = [*range(0, n, size), n]
+    cut = lambda a, lo, hi: a[lo:hi] if jnp.ndim(a) > 0 else a  # noqa: E731 - scalars go to every block
+    return [tuple(cut(a, lo, hi) for a in arrays) for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 def _in_blocks(fn, blocks):
@@ -139,15 +165,25 @@ def _in_blocks(fn, blocks):
 
     def run(params, *arrays):
         n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
-        k = _block_count(n, blocks)
-        # Blocks start at multiples of _BLOCK_ALIGN samples: a slice at any other offset made
-        # XLA's kernels 5x slower (75 against 15 ns per pair for 3 blocks of ~65541 pairs).
-        size = -(-n // k)
-        if n >= k * _BLOCK_ALIGN:
-            size = -(-size // _BLOCK_ALIGN) * _BLOCK_ALIGN
-        bounds = [*range(0, n, size), n]
-        cut = lambda a, lo, hi: a[lo:hi] if jnp.ndim(a) > 0 else a  # noqa: E731 - scalars go to every block
-        return tuple(fn(params, *(cut(a, lo, hi) for a in arrays)) for lo, hi in zip(bounds[:-1], bounds[1:]))
+        return tuple(fn(params, *part) for part in _block_slices(arrays, _block_count(n, blocks)))
+
+    return run
+
+
+def _value_and_grad_in_blocks(loss, blocks):
+    """``((loss, failed), grad)`` of a loss that sums over samples, as the sum of its value and
+    gradient over independent sub-blocks of the samples (checks deferred, as
+    :func:`_deferred_value_and_grad`)."""
+    vg = _deferred_value_and_grad(loss)
+
+    def run(params, *arrays):
+        n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
+        k = _block_count(n, blocks, _default_chunk(GRADIENT_BLOCK, arrays), GRADIENT_BLOCKS)
+        outs = [vg(params, *part) for part in _block_slices(arrays, k)]
+        value = functools.reduce(jnp.add, [v for (v, _), _ in outs])
+        failed = functools.reduce(jnp.logical_or, [f for (_, f), _ in outs])
+        grad = jax.tree.map(lambda *g: functools.reduce(jnp.add, g), *[g for _, g in outs])
+        return (value, failed), grad
 
     return run
 
@@ -167,8 +203,7 @@ def chunked(fn, *, chunk=None, blocks=None, compiler_options=None):
     ``None`` for :func:`hairjax.compiler_options` (512-bit vectors on CPU), ``{}`` for XLA's
     defaults.
     """
-    if blocks is not None and (not isinstance(blocks, (int, np.integer)) or isinstance(blocks, bool) or blocks < 1):
-        raise ValueError(f"blocks must be None or an int >= 1, got {blocks!r}")
+    _check_blocks(blocks)
 
     def run(params, *arrays):
         _, parts = _split(arrays, _default_chunk(FORWARD_CHUNK, arrays) if chunk is None else chunk)
@@ -181,18 +216,21 @@ def chunked(fn, *, chunk=None, blocks=None, compiler_options=None):
     return run
 
 
-def chunked_value_and_grad(loss, params, *arrays, chunk=None, compiler_options=None):
+def chunked_value_and_grad(loss, params, *arrays, chunk=None, blocks=None, compiler_options=None):
     """Value and gradient w.r.t. ``params`` of a loss that sums over samples, in compiled chunks.
 
     ``loss(params, *arrays)`` must be a scalar that is a sum of per-sample terms (e.g.
     ``jnp.sum(w * (hairjax.bcsdf(p, wo, wi, h) - target) ** 2)`` with w and target among the
     arrays), so that the total is the sum over chunks. Returns ``(value, grad)`` as
     ``jax.value_and_grad(loss)(params, *arrays)`` would, with ``grad`` shaped like ``params``.
-    ``chunk=None``: 2^15 samples in float32, 2^14 in float64. ``compiler_options`` as for
-    :func:`chunked`.
+    ``chunk=None``: 2^16 samples in float32, 2^15 in float64. ``blocks``: each call sums the
+    value and gradient of this many independent consecutive sub-blocks of its chunk;
+    ``None``: on CPU one per 2^15 samples (2^14 in float64), at most 2, elsewhere 1.
+    ``compiler_options`` as for :func:`chunked`.
     """
+    _check_blocks(blocks)
     _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)
-    vg = _cached(_value_and_grad, loss, _deferred_value_and_grad, compiler_options)
+    vg = _cached(_value_and_grad, loss, lambda g: _value_and_grad_in_blocks(g, blocks), compiler_options, variant=blocks)
     (value, failed), grad = vg(params, *parts[0])
     flags = [failed]
     for part in parts[1:]:

@@ -76,6 +76,38 @@ def test_chunked_value_and_grad_equals_the_full_gradient():
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
 
 
+def test_chunked_value_and_grad_sub_blocks_give_the_same_values_and_errors():
+    """Gradient calls summed over independent sub-blocks (``blocks``) equal the full
+    jax.value_and_grad, in float64 to 1e-10; a bad sample in a later block raises the kernel's
+    own error; the default block count follows the chunk's length and dtype (one per 2^15
+    samples in float32, 2^14 in float64, at most 2). Expected values: the unchunked
+    gradient; the block counts from the rule in hairjax._chunked."""
+    from hairjax import _chunked
+
+    wo, wi, h = _pairs(700, seed=5)
+    target = 0.8 * hairjax.bcsdf(PARAMS, wo, wi, h)
+
+    def loss(p, wo, wi, h, target):
+        return jnp.sum((hairjax.bcsdf(p, wo, wi, h, gradient="closed") - target) ** 2)
+
+    value_ref, grad_ref = jax.value_and_grad(loss)(PARAMS, wo, wi, h, target)
+    for blocks in (2, 3):  # chunks of 256, 256 and 188 samples, each in 2 or 3 blocks
+        value, grad = hairjax.chunked_value_and_grad(loss, PARAMS, wo, wi, h, target, chunk=256, blocks=blocks)
+        np.testing.assert_allclose(value, value_ref, rtol=1e-12)
+        for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(grad_ref)):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+    with pytest.raises(Exception, match="h must be finite and in"):
+        hairjax.chunked_value_and_grad(loss, PARAMS, wo, wi, h.at[500].set(2.0), target, chunk=256, blocks=2)
+    for bad in (0, True, 2.0):
+        with pytest.raises(ValueError, match="blocks must be None or an int >= 1"):
+            hairjax.chunked_value_and_grad(loss, PARAMS, wo, wi, h, target, blocks=bad)
+    rule = lambda n, block: _chunked._block_count(n, None, block, _chunked.GRADIENT_BLOCKS)  # noqa: E731
+    assert [rule(n, 1 << 15) for n in (700, 1 << 15, 1 << 16, 1 << 17)] == [1, 1, 2, 2]
+    f32, f64 = np.zeros(1, np.float32), np.zeros(1, np.float64)
+    assert _chunked._default_chunk(_chunked.GRADIENT_BLOCK, (f32,)) == 1 << 15
+    assert _chunked._default_chunk(_chunked.GRADIENT_BLOCK, (f64,)) == 1 << 14
+
+
 def test_chunked_rejects_bad_arguments():
     wo, wi, h = _pairs(10)
     with pytest.raises(ValueError, match="argument 2 has 9 samples"):

@@ -43,7 +43,7 @@ ap.add_argument("--far-n", type=int, default=125_000,
                 "--far-n 1000000 for the full set)")
 ap.add_argument("--far-chunk", type=int, default=62_500, help="pairs per bcsdf_far call (memory bound)")
 ap.add_argument("--chunk", type=int, default=None, help="pairs per call for the hairjax.chunked forward row (default: the library's, 2^18 float32 / 2^17 float64)")
-ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^15 / 2^14)")
+ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^16 / 2^15 in blocks of 2^15 / 2^14)")
 ap.add_argument("--no-far", action="store_true")
 ap.add_argument("--no-numpy", action="store_true")
 ap.add_argument("--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts")
@@ -216,8 +216,9 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     t_d = best_time(lambda: run_d(params, wo_j, wi_j, h_j).block_until_ready(), reps)
     rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward, XLA default options", dtype, t_d / n * 1e9, tc_d))
     out["chunked, XLA defaults"] = (t_d / n, None)  # forward only
-    # The library's gradient chunk (2^15 float32) is the closed-form adjoint's best: 20-25 %
-    # faster than 2^16, ~2x faster than 2^18 (bench_gradient_chunks.py, docs/performance.md).
+    # The library's gradient chunk: 2^16 float32 pairs per call in two blocks of 2^15, the
+    # closed-form adjoint's best block (20-25 % faster than 2^16, ~2x faster than 2^18;
+    # bench_gradient_chunks.py, docs/performance.md).
     grad_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_CHUNK, (wo_j,))
     vg = lambda: hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j, chunk=grad_chunk)  # noqa: E731
     t0 = time.perf_counter()
@@ -226,11 +227,13 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     t_g = best_time(lambda: jax.block_until_ready(vg()), reps)
     rows.append((f"hairjax chunked[{grad_chunk}] bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g))
     out["chunked closed"] = (t_fwd / n, t_g / n)
+    # bcsdf_value_and_grad in calls of the gradient's block size (one block per call).
+    fused_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_BLOCK, (wo_j,))
     t0 = time.perf_counter()
-    jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, grad_chunk))
+    jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, fused_chunk))
     tc_g = time.perf_counter() - t0
-    t_g = best_time(lambda: jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, grad_chunk)), reps)
-    rows.append((f"hairjax chunked[{grad_chunk}] bcsdf_value_and_grad (5 params)", dtype, t_g / n * 1e9, tc_g))
+    t_g = best_time(lambda: jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, fused_chunk)), reps)
+    rows.append((f"hairjax chunked[{fused_chunk}] bcsdf_value_and_grad (5 params)", dtype, t_g / n * 1e9, tc_g))
     out["chunked fused"] = (t_fwd / n, t_g / n)
     if not args.no_far:
         m = args.far_chunk
