@@ -47,8 +47,10 @@ GRADIENT_CHUNK = 1 << 16
 FORWARD_BLOCK = 1 << 16
 FORWARD_BLOCKS = 4
 # The gradient's calls likewise: one value_and_grad per block of 2^15 samples (2^14 in
-# float64), summed in the call. Against one 2^15-pair block per call, 1e6 pairs, closed-form
-# gradient: -7.7 ns per pair (18 of 20 interleaved rounds; docs/performance.md).
+# float64), summed in the call. Against one 2^15-pair block per call, interleaved at 2^20
+# pairs: closed-form gradient -4.4 ns per pair (26 of 30 rounds), autodiff -4.9 (17 of 20),
+# float64 closed-form -14.9 (15 of 16), for about twice the first call's compile time
+# (docs/performance.md).
 GRADIENT_BLOCK = 1 << 15
 GRADIENT_BLOCKS = 2
 _BLOCK_ALIGN = 256
