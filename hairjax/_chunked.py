@@ -146,9 +146,11 @@ def _block_count(n, blocks, block=FORWARD_BLOCK, most=FORWARD_BLOCKS):
     return int(min(blocks, max(n, 1)))
 
 
-def _block_slices(arrays, k):
-    """The per-sample ``arrays`` cut into ``k`` consecutive blocks (scalars go to every block)."""
+def _block_slices(arrays, blocks, block=FORWARD_BLOCK, most=FORWARD_BLOCKS):
+    """The per-sample ``arrays`` cut into :func:`_block_count` consecutive blocks (scalars go
+    to every block)."""
     n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
+    k = _block_count(n, blocks, block, most)
     # Blocks start at multiples of _BLOCK_ALIGN samples: a slice at any other offset made
     # XLA's kernels 5x slower (75 against 15 ns per pair for 3 blocks of ~65541 pairs).
     size = -(-n // k)
@@ -160,16 +162,22 @@ def _block_slices(arrays, k):
 
 
 def _in_blocks(fn, blocks):
-    """``fn`` on consecutive static slices of the per-sample arguments (``_block_count`` of
-    them), as a tuple of outputs: independent kernels that XLA may run side by side. Not
+    """``fn`` on consecutive static slices of the per-sample arguments (:func:`_block_slices`),
+    as a tuple of outputs: independent kernels that XLA may run side by side. Not
     concatenated here, which would join the blocks' last kernels into one (the caller
     concatenates every call's outputs once)."""
 
     def run(params, *arrays):
-        n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
-        return tuple(fn(params, *part) for part in _block_slices(arrays, _block_count(n, blocks)))
+        return tuple(fn(params, *part) for part in _block_slices(arrays, blocks))
 
     return run
+
+
+def _summed(outs):
+    """(sum of the values, sum of the gradients) of ``((value, failed), grad)`` outputs, in order."""
+    value = functools.reduce(jnp.add, [v for (v, _), _ in outs])
+    grad = jax.tree.map(lambda *g: functools.reduce(jnp.add, g), *[g for _, g in outs])
+    return value, grad
 
 
 def _value_and_grad_in_blocks(loss, blocks):
@@ -179,13 +187,10 @@ def _value_and_grad_in_blocks(loss, blocks):
     vg = _deferred_value_and_grad(loss)
 
     def run(params, *arrays):
-        n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
-        k = _block_count(n, blocks, _default_chunk(GRADIENT_BLOCK, arrays), GRADIENT_BLOCKS)
-        outs = [vg(params, *part) for part in _block_slices(arrays, k)]
-        value = functools.reduce(jnp.add, [v for (v, _), _ in outs])
-        failed = functools.reduce(jnp.logical_or, [f for (_, f), _ in outs])
-        grad = jax.tree.map(lambda *g: functools.reduce(jnp.add, g), *[g for _, g in outs])
-        return (value, failed), grad
+        parts = _block_slices(arrays, blocks, _default_chunk(GRADIENT_BLOCK, arrays), GRADIENT_BLOCKS)
+        outs = [vg(params, *part) for part in parts]
+        value, grad = _summed(outs)
+        return (value, functools.reduce(jnp.logical_or, [f for (_, f), _ in outs])), grad
 
     return run
 
@@ -233,13 +238,8 @@ def chunked_value_and_grad(loss, params, *arrays, chunk=None, blocks=None, compi
     _check_blocks(blocks)
     _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)
     vg = _cached(_value_and_grad, loss, lambda g: _value_and_grad_in_blocks(g, blocks), compiler_options, variant=blocks)
-    (value, failed), grad = vg(params, *parts[0])
-    flags = [failed]
-    for part in parts[1:]:
-        (v, failed), g = vg(params, *part)
-        value = value + v
-        grad = jax.tree.map(jnp.add, grad, g)
-        flags.append(failed)
-    _validate.raise_failed(flags, _rerun_checked(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options, params, parts))
+    outs = [vg(params, *part) for part in parts]
+    value, grad = _summed(outs)
+    _validate.raise_failed([f for (_, f), _ in outs], _rerun_checked(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options, params, parts))
     return value, grad
 
