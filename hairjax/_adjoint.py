@@ -1,9 +1,9 @@
-"""The parameter adjoint of the near-field BCSDF in closed form (docs/performance.md).
+"""The parameter adjoint of the near-field BCSDF in closed form (docs/performance.md, the closed-form adjoint).
 
 For a cotangent g (..., C) on S = :func:`hairjax.bcsdf` (exact longitudinal lobe, logistic
 detector), :func:`value_and_param_vjp` returns S and the gradient of sum(g S) with respect
 to every :class:`HairParams` field in one pass. Written out with the chain rule on the
-factorisation of section 4 of PHYSICS.md,
+factorisation of the bracket (docs/theory.md §8),
 
     S_c = sum_p W_p A_p(F, 1 - F, T_c, 1 - T_c),   W_p = M_p(v_p, theta_o^(p)) N_p(phi - Phi_p, s),
     T_c = exp(-sigma_c l),
@@ -16,18 +16,29 @@ Fresnel (``jax.jvp``); every other partial is a closed form from the kernel that
 (:func:`hairjax._longitudinal._log_mp_exact_parts`, :func:`hairjax._azimuthal.trimmed_logistic_log_partials`,
 :func:`hairjax._attenuation.attenuation_partials`). The value terms are those kernels' own.
 
-Why: reverse-mode autodiff of the kernel makes XLA on CPU write ~130 per-sample arrays
-(every multiply-used intermediate of the backward pass); this form writes ~55 and is
-1.3-2.3x faster (docs/performance.md). It is checked against autodiff of the plain kernel in
-tests/test_bcsdf.py.
+Why: reverse-mode autodiff of the kernel keeps every multiply-used intermediate of the
+backward pass as a per-sample array; this form keeps far fewer (docs/performance.md,
+Performance invariants: "closed-form adjoint"). It is checked against autodiff of the plain
+kernel in tests/test_bcsdf.py.
 """
 
 import jax
 import jax.numpy as jnp
 
 from ._attenuation import absorb, attenuation_partials, path_geometry, refraction_angle, residual_partials
-from ._azimuthal import azimuthal_scale, incidence_rotation, lobe_offset, trimmed_logistic_log_partials, weighted_trimmed_logistic
-from ._longitudinal import _log_mp_exact_parts, lobe_variance_factor, longitudinal_variance, tilted_with_derivative
+from ._azimuthal import (
+    azimuthal_scale,
+    incidence_rotation,
+    lobe_offset,
+    trimmed_logistic_log_partials,
+    weighted_trimmed_logistic,
+)
+from ._longitudinal import (
+    _log_mp_exact_parts,
+    lobe_variance_factor,
+    longitudinal_variance,
+    tilted_with_derivative,
+)
 from ._params import HairParams
 from ._projection import project
 from ._safe import PI
@@ -81,9 +92,7 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     # custom_vjp gradient shares with the forward's values), and the log-derivatives of N_p in
     # s and in its argument x_p = phi - Phi_p (from the kernel's own complex products; phi is an
     # Azimuth, e^{i phi}); x_p's eta-derivative is -2 p d gamma_t / d eta (below). Every partial
-    # of W_p is W_p times a log-derivative, so N_p itself is never needed: an N_p array would
-    # have its only consumers in the final (..., 4 + C) stack, whose kernel XLA emits as one
-    # loop per column, recomputing it in each (docs/performance.md).
+    # of W_p is W_p times a log-derivative, so N_p itself is never needed.
     s, d_s = _with_derivative(azimuthal_scale, params.beta_n)
     ray = project(h, sin_o, cos_o, eta)
     w, dlog_n_s, dlog_n_x = [], [], []
@@ -96,12 +105,9 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
         dlog_n_x.append(d_log_x)
 
     # Channel stage, one channel at a time on per-sample arrays: S_c = sum_p W_p A_p(T_c), and
-    # the channel sums of g_c dS_c / d(F, 1 - F, x = sigma_c l) that the chain rule needs.
-    # Written per channel rather than on (..., C) arrays, XLA on CPU fuses each channel's
-    # partials into the kernels that contract them, where an (..., C) kernel takes in no
-    # expensive per-sample producer: array accesses per pair at 2^15 pairs (float32), when this
-    # was written, 407 -> 339 (bcsdf_value_and_grad) and 410 -> 289 (the custom_vjp
-    # gradient); 3-10 % faster in most interleaved rounds (docs/performance.md).
+    # the channel sums of g_c dS_c / d(F, 1 - F, x = sigma_c l) that the chain rule needs
+    # (per channel rather than on (..., C) arrays: docs/performance.md, Performance
+    # invariants: "adjoint channel stage").
     w = w + ([m[p_max] * (1.0 / (2.0 * PI))] if residual else [])
     channels = jnp.shape(sigma_a)[-1]
     shape = jnp.broadcast_shapes(jnp.shape(w[0]), jnp.shape(sigma_a)[:-1])
@@ -135,8 +141,8 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     contributions = [jnp.broadcast_to(c, shape) for c in (c_eta, c_beta_m, c_beta_n, c_alpha)]
     c_sigma = [jnp.broadcast_to(c, shape) for c in c_sigma]
     if all(jnp.ndim(x) == 0 for x in scalars) and jnp.ndim(sigma_a) == 1:
-        # One reduction for every parameter: separate ones let XLA recompute the shared
-        # per-sample terms once per parameter (docs/performance.md).
+        # One reduction for every parameter, so that the shared per-sample terms are computed
+        # once (docs/performance.md, Performance invariants: "one gradient reduction").
         total = jnp.sum(jnp.stack(contributions + c_sigma, -1).reshape(-1, 4 + channels), axis=0)
         grads = [total[k].astype(jnp.result_type(x)) for k, x in enumerate(scalars)]
         g_sigma = total[4:].astype(jnp.result_type(sigma_a))

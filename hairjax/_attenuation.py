@@ -1,4 +1,4 @@
-"""Path attenuation A_p and exit azimuth Phi(p, h) (PHYSICS.md section 1).
+"""Path attenuation A_p and exit azimuth Phi(p, h) (docs/theory.md §4-§5).
 
 A ray that enters at offset h either reflects (p = 0, R) or refracts in, reflects p - 1
 times inside and refracts out (p = 1 TT, 2 TRT, ...). On a circle every internal
@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._custom_types import Angle, Channels, Offset, PerChannel, PerSample, Scalar
 from ._fresnel import unpolarised
 from ._projection import project
 from ._safe import PI, div_by_nonnegative, safe_asin, safe_atan2, safe_div
@@ -56,9 +57,9 @@ def absorb(geometry: PathGeometry, sigma_a, *, channel_axis: bool = False) -> Pa
     if channel_axis:
         f, one_minus_f, length = f[..., None], one_minus_f[..., None], length[..., None]
     x = sigma_a * length
-    # The barrier keeps XLA's algebraic simplifier from rewriting the powers T^p of the lobes as
-    # exp(-p x), one more exp per power (T^2, T^3: 2 of the forward's 13 exp ops, each run per
-    # channel). XLA drops it before fusion; values move by rounding only (T*T against exp(-2x)).
+    # The barrier keeps the powers T^p of the lobes as products of T rather than rewritten as
+    # exp(-p x), one more exp per power (docs/performance.md, Performance invariants:
+    # "T^p as products").
     t = jax.lax.optimization_barrier(jnp.exp(-x))
     return PathFactors(f, one_minus_f, t, -jnp.expm1(-x))
 
@@ -185,8 +186,8 @@ def _validated(h, theta, eta, sigma_a):
     return h, jnp.sin(theta), jnp.cos(theta), eta, sigma_a
 
 
-def attenuation(p: int, h, theta, eta, sigma_a):
-    """Attenuation A_p of path p at offset h (PHYSICS.md section 1).
+def attenuation(p: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels) -> PerChannel:
+    """Attenuation A_p of path p at offset h (docs/theory.md §4).
 
     Args:
       p: path index, a Python int >= 0: 0 = R, 1 = TT, 2 = TRT, ...
@@ -203,7 +204,7 @@ def attenuation(p: int, h, theta, eta, sigma_a):
     return attenuation_kernel(p, *_validated(h, theta, eta, sigma_a))
 
 
-def attenuation_residual(p_max: int, h, theta, eta, sigma_a):
+def attenuation_residual(p_max: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels) -> PerChannel:
     """The sum of A_p over all p >= p_max, in closed form; arguments as :func:`attenuation`.
 
     p_max is a Python int >= 1. At sigma_a = 0, sum_{p < p_max} A_p plus this is exactly 1.
@@ -213,7 +214,7 @@ def attenuation_residual(p_max: int, h, theta, eta, sigma_a):
     return residual_kernel(p_max, *_validated(h, theta, eta, sigma_a))
 
 
-def exit_azimuth(p: int, h, theta, eta):
+def exit_azimuth(p: int, h: Offset, theta: Angle, eta: Scalar) -> PerSample:
     """Exit azimuth Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi, radians, not wrapped.
 
     The azimuth of the exit direction minus that of the incident direction ``wo`` (both

@@ -1,11 +1,12 @@
-"""Azimuthal detectors and lobes N_p(phi) (PHYSICS.md sections 2-4).
+"""Azimuthal detectors and lobes N_p(phi) (docs/theory.md §7; the peers' detectors: docs/models.md).
 
 ``phi`` is always phi_i - phi_o, the azimuth of the scattered direction relative to the
 incident one, and a path p sends the ray at offset h to Phi(p, h) (``_attenuation``).
 
 - Near field (one h): N_p = D(phi - Phi(p, h)), D a detector normalised on [-pi, pi].
 - Far field: N_p(phi) = 1/2 int_{-1}^{1} A_p(h) D(phi - Phi(p, h)) dh, integrated over
-  gamma_i = asin h (dh = cos gamma_i d gamma_i), where the integrand is smooth.
+  gamma_i = asin h (dh = cos gamma_i d gamma_i), where the integrand is smooth
+  (:mod:`hairjax._farfield`).
 - Marschner 2003: the detector-free limit, a sum over the roots of Phi(p, h) = phi
   (``_marschner.py``).
 
@@ -23,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._safe import PI, TWO_PI, atan2_fusable, safe_atan2, wrap_angle
+from ._projection import project
+from ._safe import PI, TWO_PI, atan2_single_use, safe_atan2, wrap_angle
 
 DETECTORS = ("logistic", "gaussian")
 SQRT_PI_OVER_8 = 0.6266570686577501
@@ -39,13 +41,9 @@ def azimuthal_scale(beta_n):
 
 
 def _trimmed_logistic(x, s, weight):
-    """weight * D(x): the weight is multiplied in before the last operation, the division.
-
-    XLA on CPU writes an expensive op with one consumer into that consumer's kernel unless the
-    consumer reuses its elements, as the (..., C) channel stage does. With the weight M_p
-    inside, W_p = M_p N_p ends in a divide and is written once as one array, instead of M_p
-    and N_p written by two kernels and both read by the channel stage (docs/performance.md).
-    """
+    """weight * D(x), with the weight multiplied in before the last operation, the division,
+    so that W_p = M_p N_p is formed as one expression (docs/performance.md, Performance
+    invariants: "weighted detector")."""
     # 1/s and the normaliser are scalars when beta_n is: one per-element divide remains.
     inv_s = 1.0 / s
     e = jnp.exp(-jnp.abs(x) * inv_s)
@@ -56,7 +54,8 @@ def _trimmed_logistic(x, s, weight):
 def trimmed_logistic(x, s):
     """Logistic density of scale s, renormalised to [-pi, pi]: e^{-|x|/s} / (s (1 + e^{-|x|/s})^2) / tanh(pi/(2s)).
 
-    Derivatives written out (custom JVP; reverse mode keeps D and one more array per lobe):
+    Derivatives written out (custom JVP, so that reverse mode keeps only D and one more array
+    per lobe):
     d log D / dx = -sign(x) tanh(|x| / 2s) / s,
     d log D / ds = |x| tanh(|x| / 2s) / s^2 - 1/s + (pi / s^2) / sinh(pi / s).
     """
@@ -113,7 +112,7 @@ def wrapped_gaussian(x, s, *, terms: int = 2):
     return norm * total
 
 
-def detector(x, s, kind: str = "logistic", weight=None):
+def detector_density(x, s, kind: str = "logistic", weight=None):
     """The normalised azimuthal detector D(x) of scale s, x already wrapped to [-pi, pi];
     ``weight * D(x)`` if ``weight`` is given (for the logistic, formed as in :func:`_trimmed_logistic`)."""
     if kind == "logistic":
@@ -142,23 +141,19 @@ def as_azimuth(phi) -> Azimuth:
     return phi if isinstance(phi, Azimuth) else Azimuth(jnp.cos(phi), jnp.sin(phi))
 
 
-def incidence_rotation(azimuth: Azimuth, sin_gamma_i, cos_gamma_i, *, store: bool = True) -> Azimuth:
+def incidence_rotation(azimuth: Azimuth, sin_gamma_i, cos_gamma_i, *, materialize: bool = True) -> Azimuth:
     """z = e^{i phi} e^{2 i gamma_i}, the part of every lobe offset that does not depend on p.
 
-    e^{2 i gamma_i} = (cos^2 - sin^2, 2 sin cos) of gamma_i. With ``store``, the two parts are
-    stacked into one (..., 2) array behind an optimisation barrier, which XLA on CPU writes
-    to memory once: as plain products they are cheap ops, which XLA recomputes, from wo, wi
-    and h, in every kernel that forms a lobe offset (several per lobe in the closed-form
-    adjoint; the barrier keeps the simplifier from folding the stack away). Near field:
-    ``bcsdf_value_and_grad`` 335 -> 293 array accesses per pair and 4-9 % faster, the forward
-    128 -> 120 and faster in two of three interleaved runs, the custom_vjp gradient within
-    noise. The far field's (..., nodes) offsets are cheaper recomputed (``store=False``;
-    storing them was 18 % slower there; docs/performance.md).
+    e^{2 i gamma_i} = (cos^2 - sin^2, 2 sin cos) of gamma_i. With ``materialize``, the two
+    parts are stacked into one (..., 2) array behind an optimisation barrier, so that the
+    compiled program computes z once for all the lobes that read it rather than from wo, wi
+    and h again in each (docs/performance.md, Performance invariants: "materialized incidence
+    rotation").
     """
     re = cos_gamma_i * cos_gamma_i - sin_gamma_i * sin_gamma_i
     im = 2.0 * sin_gamma_i * cos_gamma_i
     re, im = azimuth.re * re - azimuth.im * im, azimuth.re * im + azimuth.im * re
-    if not store:
+    if not materialize:
         return Azimuth(re, im)
     shape = jnp.broadcast_shapes(jnp.shape(re), jnp.shape(im))
     z = jax.lax.optimization_barrier(jnp.stack([jnp.broadcast_to(re, shape), jnp.broadcast_to(im, shape)], -1))
@@ -170,10 +165,9 @@ def lobe_offset(p: int, rotation: Azimuth, sin_gamma_t, cos_gamma_t):
 
     Formed as the angle of z (e^{-i gamma_t})^{2p} (-1)^p, z = e^{i phi} e^{2 i gamma_i}
     (:func:`incidence_rotation`), one atan2 of products of unit complex numbers, rather than
-    from the angles gamma_i = asin h and gamma_t: those two inverse sines cost two divides
-    with several uses each (arrays that XLA on CPU writes to memory) and their polynomials
-    are recomputed in every lobe (docs/performance.md). The same angle up to rounding, and
-    no cancellation of large angles.
+    from the angles gamma_i = asin h and gamma_t: the same angle up to rounding, without
+    cancellation of large angles, and with no inverse sine per lobe (docs/performance.md,
+    Performance invariants: "lobe offsets from complex products").
     """
     re, im = rotation.re, rotation.im
     if p > 0:
@@ -184,12 +178,29 @@ def lobe_offset(p: int, rotation: Azimuth, sin_gamma_t, cos_gamma_t):
             re, im = re * t_re - im * t_im, re * t_im + im * t_re
     if p % 2:
         re, im = -re, -im
-    return atan2_fusable(im, re)  # one consumer in the forward (the detector): its divide fuses
+    return atan2_single_use(im, re)  # its one consumer is the detector
 
 
-def np_near(phi, phi_p, s, kind: str = "logistic"):
-    """Near-field N_p = D(phi - Phi(p, h)) with the difference wrapped to [-pi, pi]."""
-    return detector(wrap_angle(phi - phi_p), s, kind)
+def detector_around_exit(phi, phi_p, s, kind: str = "logistic"):
+    """D(phi - Phi_p) with the difference wrapped to [-pi, pi]: the lobe around exit azimuth Phi_p."""
+    return detector_density(wrap_angle(phi - phi_p), s, kind)
+
+
+def near_field_terms(eta, beta_n, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector: str,
+                     materialize_rotation=True, weights=None):
+    """[N_p(phi; h) for p < p_max], per sample (no channel axis); [weights[p] N_p] if
+    ``weights`` is given (the near field's M_p, formed as in :func:`detector`).
+
+    ``azimuth``: e^{i phi} as an :class:`Azimuth`, or the angle phi itself (converted with cos
+    and sin). ``materialize_rotation``: as ``materialize`` of :func:`incidence_rotation`.
+    """
+    azimuth = as_azimuth(azimuth)
+    s = azimuthal_scale(beta_n)
+    ray = project(h, sin_theta_o, cos_theta_o, eta)
+    rotation = incidence_rotation(azimuth, h, ray.cos_gamma_i, materialize=materialize_rotation)
+    offsets = [lobe_offset(p, rotation, ray.sin_gamma_t, ray.cos_gamma_t) for p in range(p_max)]
+    weights = [None] * p_max if weights is None else weights
+    return [detector_density(x, s, detector, weight=w) for x, w in zip(offsets, weights)]
 
 
 def sample_trimmed_logistic(u, s):

@@ -1,16 +1,12 @@
 """Large batches in cache-sized compiled calls (docs/performance.md).
 
-XLA on CPU writes a kernel's shared intermediates to memory (~25 arrays per evaluation for
-:func:`hairjax.bcsdf`, ~130 for its autodiff gradient). One call on 1e6 direction pairs makes
-those arrays ~100 MB (forward) and ~500 MB (gradient), far beyond this CPU's caches, and the
-call becomes memory bound. Split into calls of 2^18 pairs (forward) or 2^16 (gradient), each
-call's arrays stay in cache; measured at 1e6 pairs: forward ~2.3x, gradient ~2x faster
-(docs/performance.md). Both cores share every call: XLA's CPU runtime runs each kernel on
-one thread and independent kernels side by side, and each call is made of independent
-sub-blocks so that there always are some (``FORWARD_BLOCK``, ``GRADIENT_BLOCK`` below). A
-``lax.map`` over chunks inside one program does not do this: XLA runs a loop body on one
-core. The calls are compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU,
-reductions kept in XLA) unless ``compiler_options`` says otherwise. Their input checks are
+A compiled kernel writes its shared per-sample intermediates to memory; on a large batch those
+arrays outgrow the CPU's caches and the call becomes memory bound. These drivers split the
+batch into calls whose intermediates stay in cache, each made of independent sub-blocks so
+that every core has a kernel to run (the sizes: :mod:`hairjax._tuning`; docs/performance.md,
+Performance invariants: "cache-sized chunks", "independent sub-blocks"). The calls are
+compiled with :func:`hairjax.compiler_options` (512-bit vectors on CPU, reductions kept in
+XLA) unless ``compiler_options`` says otherwise. Their input checks are
 deferred (:func:`hairjax._validate.deferred`): each call returns its checks as a flag instead
 of holding an ``error_if`` host callback, which slows calls dispatched back to back and keeps
 jax's persistent cache from storing the program; after the last call the flags are read at
@@ -28,32 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _compile, _validate
+from . import _compile, _tuning, _validate
 
-# Sized so that one call's intermediates fit the 32 MB L3 cache: ~25 arrays per pair forward
-# (2^18 float32 pairs = 26 MB), ~130 for the autodiff gradient (2^15 pairs = 17 MB); halved for
-# float64. The closed-form adjoint (~50 arrays) measured 20-25 % faster in blocks of 2^15 than
-# of 2^16, autodiff 5-13 % slower (experiments/benchmarks/bench_gradient_chunks.py,
-# 2026-12-18). A gradient call takes two such blocks (below).
-FORWARD_CHUNK = 1 << 18
-GRADIENT_CHUNK = 1 << 16
-# XLA's CPU runtime runs each kernel on one thread, and two independent kernels at a time.
-# One bcsdf call is a chain whose first kernels (decoding the directions) and last (the
-# channel stage) have nothing to run beside them, so one core idles there. A call made of
-# independent sub-blocks of 2^16 samples (at most 4) keeps both busy: chunked forward -0.4 to
-# -1.5 ns per pair (2-7 %) in five interleaved A/Bs at 1e6 and 2^20 pairs, for about twice the
-# time of the first call (3.2 s against 1.5 s, compiling; docs/performance.md). Accelerators
-# get one block.
-FORWARD_BLOCK = 1 << 16
-FORWARD_BLOCKS = 4
-# The gradient's calls likewise: one value_and_grad per block of 2^15 samples (2^14 in
-# float64), summed in the call. Against one 2^15-pair block per call, interleaved at 2^20
-# pairs: closed-form gradient -4.4 ns per pair (26 of 30 rounds), autodiff -4.9 (17 of 20),
-# float64 closed-form -14.9 (15 of 16), for about twice the first call's compile time
-# (docs/performance.md).
-GRADIENT_BLOCK = 1 << 15
-GRADIENT_BLOCKS = 2
-_BLOCK_ALIGN = 256
+FORWARD_CHUNK, GRADIENT_CHUNK = _tuning.FORWARD_CHUNK, _tuning.GRADIENT_CHUNK
+FORWARD_BLOCK, FORWARD_BLOCKS = _tuning.FORWARD_BLOCK, _tuning.FORWARD_BLOCKS
+GRADIENT_BLOCK, GRADIENT_BLOCKS = _tuning.GRADIENT_BLOCK, _tuning.GRADIENT_BLOCKS
 
 
 def _default_chunk(float32_chunk, arrays):
@@ -102,8 +77,7 @@ def _host_view(a):
     """A NumPy view (no copy) of an array that lives in host memory, else a jax array.
 
     Slicing a NumPy view is free, while each slice of a jax array is an eagerly dispatched
-    copy (one per argument and chunk; measured ~10 % of the chunked forward at 2^16 pairs).
-    Arrays on an accelerator stay there and are sliced by jax.
+    copy (one per argument and chunk). Arrays on an accelerator stay there and are sliced by jax.
     """
     if not isinstance(a, (np.ndarray, jax.Array)):
         a = jnp.asarray(a)
@@ -151,11 +125,11 @@ def _block_slices(arrays, blocks, block=FORWARD_BLOCK, most=FORWARD_BLOCKS):
     to every block)."""
     n = next(a.shape[0] for a in arrays if jnp.ndim(a) > 0)
     k = _block_count(n, blocks, block, most)
-    # Blocks start at multiples of _BLOCK_ALIGN samples: a slice at any other offset made
-    # XLA's kernels 5x slower (75 against 15 ns per pair for 3 blocks of ~65541 pairs).
+    # Blocks start at multiples of BLOCK_ALIGN samples (docs/performance.md, Performance
+    # invariants: "aligned sub-blocks").
     size = -(-n // k)
-    if n >= k * _BLOCK_ALIGN:
-        size = -(-size // _BLOCK_ALIGN) * _BLOCK_ALIGN
+    if n >= k * _tuning.BLOCK_ALIGN:
+        size = -(-size // _tuning.BLOCK_ALIGN) * _tuning.BLOCK_ALIGN
     bounds = [*range(0, n, size), n]
     cut = lambda a, lo, hi: a[lo:hi] if jnp.ndim(a) > 0 else a  # noqa: E731 - scalars go to every block
     return [tuple(cut(a, lo, hi) for a in arrays) for lo, hi in zip(bounds[:-1], bounds[1:])]
@@ -203,7 +177,7 @@ def chunked(fn, *, chunk=None, blocks=None, compiler_options=None):
     Returns a function of ``(params, *arrays)`` whose result equals ``fn(params, *arrays)``:
     chunks of ``chunk`` samples (the last one shorter, compiled once more) are evaluated by
     one jitted call each and concatenated. ``chunk=None``: 2^18 pairs in float32, 2^17 in
-    float64 (the intermediates of one call then fit this CPU's 32 MB L3 cache).
+    float64 (:mod:`hairjax._tuning`).
     ``blocks``: each call evaluates ``fn`` on this many independent consecutive sub-blocks of
     its chunk; ``None``: on CPU one per 2^16 samples, at most 4 (so that both cores stay busy;
     module doc), elsewhere 1. ``compiler_options``: the XLA options of the compiled calls;

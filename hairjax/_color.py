@@ -36,30 +36,39 @@ colour (:func:`fiber_color`); :func:`sigma_a_from_fiber_color` inverts it by New
 
 import functools
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
 from ._attenuation import path_factors
+from ._custom_types import RGB, Angle, Channels, PerChannel, Scalar
 from ._params import HairParams, validate_params
+from ._pigments import (  # noqa: F401 (the constants are part of this module's documented surface)
+    BLENDER_EUMELANIN_SIGMA_A,
+    BLENDER_PHEOMELANIN_SIGMA_A,
+    EUMELANIN_SIGMA_A,
+    PHEOMELANIN_SIGMA_A,
+)
+from ._quadrature import half_offset_rule, inclination_rule
 from ._safe import safe_div
 from ._spectral import VISIBLE_RANGE_NM, concrete_wavelengths, spectrum_to_rgb
-from ._validate import check_beta, check_eta, check_theta
+from ._validate import (
+    COLOR,
+    NONNEGATIVE,
+    UNIT_INTERVAL,
+    Range,
+    check,
+    check_beta,
+    check_eta,
+    check_theta,
+    int_option,
+    range_rule,
+)
 
 # --- Constants, each with its source -------------------------------------------------------
 
-# pbrt-v3 src/materials/hair.cpp and pbrt-v4 src/pbrt/bxdfs.cpp, SigmaAFromConcentration;
-# Mitsuba 3 src/bsdfs/hair.cpp. Per unit concentration, per unit fiber radius.
-EUMELANIN_SIGMA_A = (0.419, 0.697, 1.37)
-PHEOMELANIN_SIGMA_A = (0.187, 0.4, 1.05)
-
-# Blender Cycles bsdf_principled_hair_sigma_from_concentration (kernel/closure/
-# bsdf_principled_hair_chiang.h) and OSL sigma_from_concentration (node_principled_hair_bsdf.osl).
-# They are pbrt's per pigment times 1.2073 (eumelanin) and 1.8333 (pheomelanin).
-BLENDER_EUMELANIN_SIGMA_A = (0.506, 0.841, 1.653)
-BLENDER_PHEOMELANIN_SIGMA_A = (0.343, 0.733, 1.924)
+# pbrt's and Blender's RGB coefficients: hairjax._pigments.
 BLENDER_MELANIN_FLOOR = 1e-4  # the max(1 - m, 0.0001) in Blender's -ln(1 - m) remap
 
 # Donner & Jensen 2006, absorption of eumelanin and pheomelanin: (prefactor in mm^-1, exponent)
@@ -79,24 +88,12 @@ CHIANG_COLOR_POLYNOMIAL = (5.969, -0.215, 2.532, -10.73, 5.574, 0.245)
 
 # --- Validation helpers --------------------------------------------------------------------
 
-
-def _check(x, bad, name, allowed):
-    return eqx.error_if(x, jnp.any(bad), f"{name} must be {allowed}")
-
-
-def _check_nonnegative(x, name):
-    x = jnp.asarray(x)
-    return _check(x, ~(jnp.isfinite(x) & (x >= 0.0)), name, "finite and >= 0")
+WAVELENGTH = Range(lambda x: (x >= VISIBLE_RANGE_NM[0]) & (x <= VISIBLE_RANGE_NM[1]),
+                   f"in [{VISIBLE_RANGE_NM[0]:g}, {VISIBLE_RANGE_NM[1]:g}] nm")
 
 
-def _check_color(c, name):
-    c = jnp.asarray(c)
-    return _check(c, ~((c > 0.0) & (c <= 1.0)), name, "in (0, 1] (linear, 1 = white)")
-
-
-def _check_closed_unit(x, name):
-    x = jnp.asarray(x)
-    return _check(x, ~((x >= 0.0) & (x <= 1.0)), name, "finite and in [0, 1]")
+def _checked(x, rng: Range, name):
+    return check(x, range_rule(rng), name)
 
 
 def _weak(x):
@@ -115,9 +112,7 @@ def _spectral_grid(wavelengths, dtype, name="wavelengths"):
     """Wavelengths (nm) as an array of ``dtype``: checked with ValueError when concrete,
     with ``eqx.error_if`` when traced."""
     if isinstance(wavelengths, jax.core.Tracer):
-        lo, hi = VISIBLE_RANGE_NM
-        wl = jnp.asarray(wavelengths, dtype)
-        return _check(wl, ~((wl >= lo) & (wl <= hi)), name, f"in [{lo:g}, {hi:g}] nm")
+        return _checked(jnp.asarray(wavelengths, dtype), WAVELENGTH, name)
     return jnp.asarray(concrete_wavelengths(wavelengths, name), dtype)
 
 
@@ -139,7 +134,7 @@ def pheomelanin_spectrum(wavelengths):
     return (MELANIN_SCALE_MM * a) * wl ** (-k)
 
 
-def sigma_a_from_melanin(eumelanin, pheomelanin=0.0, *, wavelengths=None):
+def sigma_a_from_melanin(eumelanin: Scalar, pheomelanin: Scalar = 0.0, *, wavelengths=None) -> PerChannel:
     """Absorption of a fiber from its eumelanin and pheomelanin concentrations.
 
     Args:
@@ -155,8 +150,8 @@ def sigma_a_from_melanin(eumelanin, pheomelanin=0.0, *, wavelengths=None):
       The dtype follows the concentrations (the wavelengths are a grid and are cast to it).
     """
     dtype = _inexact_dtype(eumelanin, pheomelanin)
-    eu = _check_nonnegative(jnp.asarray(eumelanin, dtype), "eumelanin")
-    pheo = _check_nonnegative(jnp.asarray(pheomelanin, dtype), "pheomelanin")
+    eu = _checked(jnp.asarray(eumelanin, dtype), NONNEGATIVE, "eumelanin")
+    pheo = _checked(jnp.asarray(pheomelanin, dtype), NONNEGATIVE, "pheomelanin")
     if wavelengths is None:
         sig_eu = jnp.asarray(EUMELANIN_SIGMA_A, dtype)
         sig_pheo = jnp.asarray(PHEOMELANIN_SIGMA_A, dtype)
@@ -181,14 +176,14 @@ def chiang_color_scale(beta_n):
 
 def _chiang_sigma_a(color, beta_n, color_name, beta_name):
     dtype = _inexact_dtype(color, beta_n)
-    c = _check_color(jnp.asarray(color, dtype), color_name)
+    c = _checked(jnp.asarray(color, dtype), COLOR, color_name)
     b = check_beta(jnp.asarray(beta_n, dtype), beta_name)
     if c.ndim < 1:
         raise ValueError(f"{color_name} must have a trailing channel axis (e.g. RGB), got shape {c.shape}")
     return jnp.square(jnp.log(c) / chiang_color_scale(b)[..., None])
 
 
-def sigma_a_from_color(color, beta_n=0.3):
+def sigma_a_from_color(color: Channels, beta_n: Scalar = 0.3) -> PerChannel:
     """Chiang et al. 2016's absorption for a target hair colour (pbrt ``SigmaAFromReflectance``).
 
     sigma_a = (ln c / P(beta_n))^2, P the polynomial of :func:`chiang_color_scale`. Chiang et al.
@@ -204,7 +199,7 @@ def sigma_a_from_color(color, beta_n=0.3):
     return _chiang_sigma_a(color, beta_n, "color", "beta_n")
 
 
-def color_from_sigma_a(sigma_a, beta_n=0.3):
+def color_from_sigma_a(sigma_a: Channels, beta_n: Scalar = 0.3) -> PerChannel:
     """Inverse of :func:`sigma_a_from_color`: c = exp(-sqrt(sigma_a) P(beta_n)).
 
     The same map Blender uses for the hair albedo (``bsdf_hair_chiang_albedo``). Its derivative
@@ -212,14 +207,14 @@ def color_from_sigma_a(sigma_a, beta_n=0.3):
     """
     dtype = _inexact_dtype(sigma_a, beta_n)
     s = jnp.asarray(sigma_a, dtype)
-    s = _check(s, ~(jnp.isfinite(s) & (s >= 0.0)), "sigma_a", "finite and >= 0")
+    s = _checked(s, NONNEGATIVE, "sigma_a")
     b = check_beta(jnp.asarray(beta_n, dtype), "beta_n")
     if s.ndim < 1:
         raise ValueError(f"sigma_a must have a trailing channel axis, got shape {s.shape}")
     return jnp.exp(-jnp.sqrt(s) * chiang_color_scale(b)[..., None])
 
 
-def sigma_a_from_dye(tint, beta_n=0.3):
+def sigma_a_from_dye(tint: Channels, beta_n: Scalar = 0.3) -> PerChannel:
     """Added absorption of a dye of colour ``tint`` (Blender's principled-hair "Tint").
 
     The dye's colour goes through Chiang's mapping, sigma_dye = (ln tint / P(beta_n))^2, and is
@@ -258,10 +253,10 @@ def sigma_a_from_blender(
     Returns (..., 3), per unit fiber radius (Blender's units are the same as pbrt's).
     """
     dtype = _inexact_dtype(melanin, melanin_redness, tint, radial_roughness, random_color, random)
-    m = _check_closed_unit(jnp.asarray(melanin, dtype), "melanin")
-    r = _check_closed_unit(jnp.asarray(melanin_redness, dtype), "melanin_redness")
-    rc = _check_closed_unit(jnp.asarray(random_color, dtype), "random_color")
-    u = _check_closed_unit(jnp.asarray(random, dtype), "random")
+    m = _checked(jnp.asarray(melanin, dtype), UNIT_INTERVAL, "melanin")
+    r = _checked(jnp.asarray(melanin_redness, dtype), UNIT_INTERVAL, "melanin_redness")
+    rc = _checked(jnp.asarray(random_color, dtype), UNIT_INTERVAL, "random_color")
+    u = _checked(jnp.asarray(random, dtype), UNIT_INTERVAL, "random")
     m = m * (1.0 + 2.0 * (u - 0.5) * rc)
     quantity = -jnp.log(jnp.maximum(1.0 - m, BLENDER_MELANIN_FLOOR))
     eu = quantity * (1.0 - r)
@@ -278,33 +273,6 @@ def sigma_a_from_blender(
 # --- One fiber's colour ---------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
-def _gamma_rule(order: int):
-    """Gauss-Legendre in gamma on [0, pi/2] for (1/2) int_{-1}^{1} g(|h|) dh, h = sin gamma.
-
-    The integrand is even in h (F and the chord depend on |h| only), so half the interval
-    suffices: (1/2) int_{-1}^{1} = int_0^1 = int_0^{pi/2} cos(gamma) d gamma. Weights sum to 1.
-    """
-    x, w = np.polynomial.legendre.leggauss(order)
-    gamma = 0.25 * np.pi * (x + 1.0)
-    weight = 0.25 * np.pi * w * np.cos(gamma)
-    return np.sin(gamma), weight / weight.sum()
-
-
-@functools.lru_cache(maxsize=None)
-def _theta_rule(order: int):
-    """Gauss-Legendre in theta on [0, pi/2] with weight cos^2(theta), normalised to sum 1.
-
-    Uniform illumination of a long fiber: the radiance from inclination theta arrives over the
-    solid angle cos(theta) d theta d phi and meets a projected width proportional to
-    cos(theta); the albedo is symmetric in theta, so half the range suffices.
-    """
-    x, w = np.polynomial.legendre.leggauss(order)
-    theta = 0.25 * np.pi * (x + 1.0)
-    weight = w * np.cos(theta) ** 2
-    return theta, weight / weight.sum()
-
-
 def _absorbed_kernel(eta, sigma_a, theta, *, order: int, theta_order: int, opaque: bool = False):
     """Unvalidated absorbed fraction 1 - rho: eta (...), sigma_a (..., C), theta None or (...).
 
@@ -315,11 +283,11 @@ def _absorbed_kernel(eta, sigma_a, theta, *, order: int, theta_order: int, opaqu
     dtype = jnp.result_type(eta, sigma_a)
     batch = jnp.broadcast_shapes(jnp.shape(eta), sigma_a.shape[:-1], () if theta is None else jnp.shape(theta))
     ones = (1,) * len(batch)
-    h_np, wh_np = _gamma_rule(order)
+    h_np, wh_np = half_offset_rule(order)
     h = jnp.asarray(h_np, dtype).reshape((-1, 1) + ones)
     wh = jnp.asarray(wh_np, dtype)
     if theta is None:
-        th_np, wt_np = _theta_rule(theta_order)
+        th_np, wt_np = inclination_rule(theta_order)
         th = jnp.asarray(th_np, dtype).reshape((1, -1) + ones)
         wt = jnp.asarray(wt_np, dtype)
     else:
@@ -340,12 +308,12 @@ _absorbed = jax.jit(_absorbed_kernel, static_argnames=("order", "theta_order", "
 
 
 def _check_rule_orders(order, theta_order):
-    for name, value in (("order", order), ("theta_order", theta_order)):
-        if not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a Python int >= 1, got {value!r}")
+    int_option("order", order, 1)
+    int_option("theta_order", theta_order, 1)
 
 
-def fiber_albedo(params: HairParams, *, theta=None, order: int = 64, theta_order: int = 16):
+def fiber_albedo(params: HairParams, *, theta: Angle | None = None, order: int = 64,
+                 theta_order: int = 16) -> PerChannel:
     """Fraction of the incident light a fiber scatters, per channel: shape (..., C).
 
     The far-field BCSDF integrated over the sphere of scattered directions,
@@ -357,7 +325,7 @@ def fiber_albedo(params: HairParams, *, theta=None, order: int = 64, theta_order
     Args:
       params: :class:`HairParams` (eta and sigma_a are used; all fields are validated).
       theta: None for uniform illumination from all directions (the cos^2-weighted mean over
-        the inclination of incidence, see :func:`_theta_rule`); or the inclination of
+        the inclination of incidence, :func:`hairjax._quadrature.inclination_rule`); or the inclination of
         incidence in radians, [-pi/2, pi/2], broadcasting with the parameters.
       order: Gauss-Legendre nodes in gamma_i over half the fiber (64: ~1e-12 for eta 1.55).
       theta_order: nodes over theta when ``theta`` is None.
@@ -369,7 +337,8 @@ def fiber_albedo(params: HairParams, *, theta=None, order: int = 64, theta_order
     return 1.0 - _absorbed(params.eta, params.sigma_a, theta, order=order, theta_order=theta_order)
 
 
-def fiber_color(params: HairParams, *, wavelengths=None, theta=None, order: int = 64, theta_order: int = 16):
+def fiber_color(params: HairParams, *, wavelengths=None, theta: Angle | None = None, order: int = 64,
+                theta_order: int = 16) -> RGB:
     """A fiber's colour under CIE D65: linear sRGB (..., 3) of :func:`fiber_albedo`.
 
     With ``wavelengths`` (nm) params.sigma_a is spectral, one channel per wavelength, and the
@@ -417,8 +386,9 @@ def _solve_albedo_batch(target, eta, theta, *, order, theta_order, tol, max_step
 
 
 def sigma_a_from_fiber_color(
-    color, eta=1.55, *, theta=None, order: int = 64, theta_order: int = 16, max_steps: int = 256
-):
+    color: Channels, eta: Scalar = 1.55, *, theta: Angle | None = None, order: int = 64, theta_order: int = 16,
+    max_steps: int = 256,
+) -> PerChannel:
     """The absorption whose single-fiber colour (:func:`fiber_albedo`) is ``color``.
 
     The single-fiber alternative to Chiang's :func:`sigma_a_from_color`: solves, channel by
@@ -439,10 +409,9 @@ def sigma_a_from_fiber_color(
     Returns (..., C) sigma_a per unit fiber radius, in color's dtype.
     """
     _check_rule_orders(order, theta_order)
-    if not isinstance(max_steps, int) or max_steps < 1:
-        raise ValueError(f"max_steps must be a Python int >= 1, got {max_steps!r}")
+    int_option("max_steps", max_steps, 1)
     dtype = _inexact_dtype(color, eta)
-    c = _check_color(jnp.asarray(color, dtype), "color")
+    c = _checked(jnp.asarray(color, dtype), COLOR, "color")
     if c.ndim < 1:
         raise ValueError(f"color must have a trailing channel axis, got shape {c.shape}")
     eta = check_eta(jnp.asarray(eta, dtype))
@@ -450,13 +419,9 @@ def sigma_a_from_fiber_color(
         theta = jnp.abs(check_theta(jnp.asarray(theta, dtype)))
     # Targets must lie above the floor, the albedo as sigma_a -> infinity (Fresnel alone).
     floor = 1.0 - _absorbed(eta, jnp.ones((1,), dtype), theta, order=order, theta_order=theta_order, opaque=True)
-    c = _check(
-        c,
-        ~(c > floor),
-        "color",
-        "above the albedo of a fully absorbing fiber (its Fresnel reflection alone, about 0.1 at "
-        "eta = 1.55 under uniform light): no sigma_a makes a single fiber darker",
-    )
+    above_floor = Range(lambda x: x > floor, "above the albedo of a fully absorbing fiber (its Fresnel reflection "
+                        "alone, about 0.1 at eta = 1.55 under uniform light): no sigma_a makes a single fiber darker")
+    c = _checked(c, above_floor, "color")
     tol = max(1e3 * float(jnp.finfo(dtype).eps), 1e-12)
     shape = c.shape
     lead = lambda x: x[..., None] if jnp.ndim(x) else x  # noqa: E731 - give it the channel axis
@@ -470,7 +435,7 @@ def sigma_a_from_fiber_color(
 
 def blender_melanin_quantity(melanin):
     """Blender's remap of the Melanin slider to a concentration: -ln(max(1 - m, 1e-4))."""
-    m = _check_closed_unit(jnp.asarray(melanin, _inexact_dtype(melanin)), "melanin")
+    m = _checked(jnp.asarray(melanin, _inexact_dtype(melanin)), UNIT_INTERVAL, "melanin")
     return -jnp.log(jnp.maximum(1.0 - m, BLENDER_MELANIN_FLOOR))
 
 

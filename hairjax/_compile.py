@@ -5,17 +5,16 @@ compiler_options=...)`` for the programs hairjax compiles itself (the chunked dr
 select_model's timings), without touching the user's process-wide ``XLA_FLAGS``:
 
 - ``xla_cpu_prefer_vector_width=512``: XLA emits 256-bit vectors by default, even on CPUs
-  with AVX-512. Measured on the 2-core AVX-512 VM of 2026-12-17: the near-field forward
-  1.5-1.8x faster, values bit-identical (``experiments/benchmarks/bench_bcsdf.py``, the "XLA
-  default options" rows). On a CPU without AVX-512, LLVM's target features cap the width
-  and the option changes nothing.
+  with AVX-512; values are bit-identical. On a CPU without AVX-512, LLVM's target features
+  cap the width and the option changes nothing.
 - ``xla_cpu_experimental_ynn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT``: by default
-  XLA hands reductions to the YNNPACK library, which sums hairjax's (N, C) and (N, 4)
-  gradient terms over N several times slower than XLA's own reduction loops; dots stay with
-  YNNPACK. Measured on the same VM (2^16 pairs per call, float32): the autodiff gradient of
-  ``sum(bcsdf)`` 2.3x faster (327 -> 143 ns per pair), the closed-form adjoint ~8 % faster,
-  the forward and the far field unchanged; the sums differ only by rounding order. The
-  option is experimental in XLA, so it is used only where this jaxlib accepts it.
+  XLA hands reductions to the YNNPACK library, whose sums of hairjax's (N, C) and (N, 4)
+  gradient terms over N are slower than XLA's own reduction loops; dots stay with YNNPACK.
+  The sums differ only by rounding order. The option is experimental in XLA, so it is used
+  only where this jaxlib accepts it.
+
+Their effect is measured by ``experiments/benchmarks/bench_bcsdf.py`` (the "XLA default
+options" rows; docs/performance.md, Performance invariants: "compiler options").
 
 Inside your own ``jax.jit``, pass ``compiler_options=hairjax.compiler_options()`` for the
 same code.

@@ -1,4 +1,4 @@
-"""Fresnel reflectance computed in the projected plane (seed, section 3).
+"""Fresnel reflectance computed in the projected plane (docs/theory.md §3).
 
 Perpendicular (s) polarisation uses the Bravais index eta', parallel (p) polarisation the
 anti-Bravais index eta'' = eta^2 cos(theta) / sqrt(eta^2 - sin^2 theta), both with the angle
@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import Angle, Offset, PerSample, Scalar
 from ._projection import ProjectedRay, project
 from ._safe import safe_div
 from ._validate import check_eta, check_h, check_theta
@@ -37,7 +38,7 @@ def _reflectance(a, b):
 
 
 def fresnel_projected(ray: ProjectedRay, cos_theta, eta) -> Fresnel:
-    """Per-polarisation Fresnel reflectances of the entry interface of ``ray`` (seed, section 3).
+    """Per-polarisation Fresnel reflectances of the entry interface of ``ray`` (docs/theory.md §3).
 
     a_s = cos(theta) cos(g_i) [= eta' cos(theta) * cos(g_i) / eta'], b_s = eta' cos(theta) cos(g_t);
     a_p = eta'' sqrt(eta^2 - sin^2 theta) cos(g_i) = eta^2 cos(theta) cos(g_i), b_p = b_s.
@@ -57,9 +58,8 @@ def unpolarised(ray: ProjectedRay, cos_theta, eta):
         1 - F = 2 b (a_s (a_p + b)^2 + a_p (a_s + b)^2) / D
 
     Both numerators are sums of non-negative terms, so 1 - F keeps its relative precision
-    near grazing incidence, as t does. Each ends in its one divide: XLA on CPU then writes F
-    and 1 - F as one array each for the channel stage, instead of the per-polarisation
-    factors that it recombined there (docs/performance.md).
+    near grazing incidence, as t does. Each ends in its one divide (docs/performance.md,
+    Performance invariants: "expensive op last").
 
     F is homogeneous of degree 0 in (a_s, a_p, b), so all three are taken divided by eta
     (a scalar): they are then at most 1, eta and 1, and D stays within float32 for eta up to
@@ -88,7 +88,7 @@ def _validated_ray(h, theta, eta):
     return project(h, jnp.sin(theta), cos_theta, eta), cos_theta, eta
 
 
-def fresnel_components(h, theta, eta):
+def fresnel_components(h: Offset, theta: Angle, eta: Scalar) -> tuple[PerSample, PerSample]:
     """Power reflectances (r_s, r_p) of a ray hitting a fiber, computed in the projected plane.
 
     Args:
@@ -97,12 +97,12 @@ def fresnel_components(h, theta, eta):
       eta: refractive index, >= 1.
 
     Returns (r_s, r_p), perpendicular and parallel, equal to the 3D Fresnel reflectances at
-    the true incidence angle cos(theta_3d) = cos(theta) cos(gamma_i) (seed, section 3).
+    the true incidence angle cos(theta_3d) = cos(theta) cos(gamma_i) (docs/theory.md §3).
     """
     fr = fresnel_projected(*_validated_ray(h, theta, eta))
     return fr.r_s, fr.r_p
 
 
-def fresnel(h, theta, eta):
+def fresnel(h: Offset, theta: Angle, eta: Scalar) -> PerSample:
     """Unpolarised reflectance F = (r_s + r_p) / 2; arguments as :func:`fresnel_components`."""
     return unpolarised(*_validated_ray(h, theta, eta))[0]

@@ -1,4 +1,4 @@
-"""Longitudinal lobes M_p(theta_i, theta_o) (PHYSICS.md sections 2-4).
+"""Longitudinal lobes M_p(theta_i, theta_o) (docs/theory.md §6; the peers' variants: docs/models.md).
 
 All lobes take sines and cosines of the two inclinations (both directions pointing away from
 the fiber, so the specular cone is theta_i = -theta_o) and a variance ``v``.
@@ -26,6 +26,7 @@ from jax.scipy.special import i0e, i1e
 from ._safe import PI, safe_sqrt
 
 BESSEL_MODES = ("exact", "pbrt", "mitsuba")
+LONGITUDINAL = BESSEL_MODES + ("gaussian",)
 
 
 def longitudinal_variance(beta_m):
@@ -149,7 +150,7 @@ def log_i0e(x):
     ``where``) and i1e for the derivative. float32: two degree-10 polynomials
     (:func:`_log_i0e_coefficients`), about a third of the arithmetic. The derivative is
     written out (custom JVP) so that reverse mode keeps one array per lobe rather than every
-    Horner partial sum (docs/performance.md).
+    Horner partial sum.
     """
     return _log_i0e_and_slope(x)[0]
 
@@ -183,7 +184,7 @@ def log_mp_exact(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o):
     d log M = (d/dv) dv + (1 + L'(x)) (cos t_o dcos t_i + cos t_i dcos t_o) / v
               - (sin t_o dsin t_i + sin t_i dsin t_o) / v,
     so reverse mode keeps three arrays per lobe instead of every intermediate of the
-    cancellation-free 1 - cos and of the Bessel function (docs/performance.md).
+    cancellation-free 1 - cos and of the Bessel function.
     """
     return _log_mp_exact_parts(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o)[0]
 
@@ -223,7 +224,7 @@ def _log_i0_compat(x, terms: int):
 
 
 def mp_compat(v, sin_theta_i, cos_theta_i, sin_theta_o, cos_theta_o, *, terms: int):
-    """pbrt-v3 / Mitsuba 3 Mp, branch for branch (PHYSICS.md section 4).
+    """pbrt-v3 / Mitsuba 3 Mp, branch for branch (docs/models.md).
 
     v <= 0.1: exp(LogI0(a) - b - 1/v + 0.6931 + log(1 / (2v))); else exp(-b) I0(a) / (2 v sinh(1/v)),
     a = cos t_i cos t_o / v, b = sin t_i sin t_o / v.
@@ -281,3 +282,27 @@ def sample_cos_theta(v, u):
 def cos_from_sin(sin_x):
     """cos x >= 0 from sin x (inclinations lie in [-pi/2, pi/2])."""
     return safe_sqrt(1.0 - sin_x * sin_x)
+
+
+def longitudinal_terms(beta_m, alpha, sin_theta_o, cos_theta_o, sin_theta_i, cos_theta_i, *, p_max: int,
+                       longitudinal: str):
+    """[M_0, ..., M_{p_max-1}, M_residual], each of the samples' shape (no channel axis).
+
+    Lobe p < p_max has the variance v_0 lobe_variance_factor(p) and theta_o tilted by
+    k_p alpha (:func:`tilted`); the residual lobe has the variance of TRT and no tilt (pbrt).
+    ``longitudinal``: one of :data:`LONGITUDINAL` (a Bessel mode of :func:`mp`, or
+    "gaussian" for :func:`gaussian_mp`).
+    """
+    v0 = longitudinal_variance(beta_m)
+    lobes = []
+    for p in range(p_max + 1):
+        v = v0 * lobe_variance_factor(p)
+        if p < p_max:
+            sin_o, cos_o = tilted(p, sin_theta_o, cos_theta_o, alpha)
+        else:
+            sin_o, cos_o = sin_theta_o, cos_theta_o
+        if longitudinal == "gaussian":
+            lobes.append(gaussian_mp(v, sin_theta_i, cos_theta_i, sin_o, cos_o))
+        else:
+            lobes.append(mp(v, sin_theta_i, cos_theta_i, sin_o, cos_o, bessel=longitudinal))
+    return lobes

@@ -5,7 +5,7 @@ collapses to
 
     N_p(phi) = sum over roots h_r of Phi(p, h) = phi of A_p(h_r) / |2 dPhi/dh (h_r)|,
 
-the beta_n -> 0 limit of the far-field quadrature (PHYSICS.md section 2). Written in
+the beta_n -> 0 limit of the far-field quadrature (docs/models.md). Written in
 gamma = asin h, dPhi/dh = (dPhi/dgamma) / cos gamma. On [-pi/2, pi/2] Phi(p, gamma) has at
 most one interior critical point per side (p cos gamma = eta' cos gamma_t, i.e.
 sin^2 gamma_c = (p^2 - eta'^2) / (p^2 - 1) for eta' < p), so it splits into at most three
@@ -13,7 +13,7 @@ monotone branches, each holding at most one root (each branch spans less than 2 
 are found by bisection, which needs no derivative and cannot leave its bracket.
 
 ``cubic=True`` uses the paper's approximation gamma_t ~ 3c/pi gamma - 4c/pi^3 gamma^3,
-c = asin(1/eta'), which is off by up to ~0.5 deg (PHYSICS.md section 5) and is kept for
+c = asin(1/eta'), which is off by up to ~0.5 deg (docs/stability.md) and is kept for
 comparison. At the TRT caustic (dPhi/dh = 0) the root sum is infinite; Marschner's handling
 fades it out near the caustic azimuths +-phi_c and adds a Gaussian glint there instead.
 """
@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._attenuation import attenuation_from_factors, path_factors, residual_from_factors
-from ._bcsdf import gamma_nodes
+from ._attenuation import attenuation_from_factors, path_factors
+from ._farfield import residual_term
 from ._safe import PI, TWO_PI, safe_asin, safe_sqrt, wrap_angle
 
 BISECTION_STEPS = 60
@@ -125,13 +125,13 @@ def _smoothstep(a, b, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-def far_roots(params, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caustic=True, order=64):
+def far_roots(eta, sigma_a, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caustic=True, order=64):
     """[N_p A_p integrated over h, by Marschner's root sum] per lobe, and the residual.
 
     Each term has shape (..., C). The residual (1/2 int A_res dh) / (2 pi) is smooth in h
-    and integrated by Gauss-Legendre in gamma with ``order`` nodes.
+    and integrated by Gauss-Legendre in gamma with ``order`` nodes
+    (:func:`hairjax._farfield.residual_term`).
     """
-    eta = params.eta
     # eta' = sqrt(1 + (eta^2 - 1) / cos^2 theta) >= 1: exactly 1 for eta = 1, where
     # sqrt(eta^2 - sin^2) / cos would be 0/0; cos^2 is floored at eps (|cos| < 3.5e-4 in
     # float32, within 0.02 deg of grazing) so that eta' and its derivative stay finite.
@@ -139,7 +139,7 @@ def far_roots(params, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caus
     eta_p = jnp.sqrt(1.0 + (eta * eta - 1.0) / jnp.maximum(cos_theta_o * cos_theta_o, eps))
 
     def a_p(p, gamma):
-        pf = path_factors(jnp.sin(gamma), sin_theta_o, cos_theta_o, eta, params.sigma_a, channel_axis=True)
+        pf = path_factors(jnp.sin(gamma), sin_theta_o, cos_theta_o, eta, sigma_a, channel_axis=True)
         return attenuation_from_factors(p, pf)
 
     terms = []
@@ -150,19 +150,13 @@ def far_roots(params, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caus
             w = jnp.where(valid, jnp.cos(gamma) / (2.0 * jnp.abs(_away_from_zero(dphi))), 0.0)
             n = n + a_p(p, gamma) * w[..., None]
         if p == 2 and caustic:
-            n = _caustic(params, n, phi, eta_p, sin_theta_o, cos_theta_o, cubic, a_p)
+            n = _caustic(n, phi, eta_p, cubic, a_p)
         terms.append(n)
-    gamma, weight = gamma_nodes(order)
-    dtype = jnp.result_type(sin_theta_o, eta)
-    h = jnp.asarray(jnp.sin(gamma), dtype)
-    ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731
-    pf = path_factors(h, ex(sin_theta_o), ex(cos_theta_o), eta, params.sigma_a, channel_axis=True)
-    res = jnp.einsum("...kc,k->...c", residual_from_factors(p_max, pf), jnp.asarray(weight, dtype))
-    terms.append(res / (2.0 * PI))
+    terms.append(residual_term(eta, sigma_a, sin_theta_o, cos_theta_o, p_max=p_max, order=order))
     return terms
 
 
-def _caustic(params, n, phi, eta_p, sin_theta_o, cos_theta_o, cubic, a_p):
+def _caustic(n, phi, eta_p, cubic, a_p):
     """Marschner 2003's TRT caustic: fade the root sum near +-phi_c, add glints there.
 
     eta' < 2: h_c = sqrt((4 - eta'^2) / 3), phi_c = Phi(2, h_c),

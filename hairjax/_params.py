@@ -5,10 +5,14 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
+from ._pigments import DEFAULT_EUMELANIN, EUMELANIN_SIGMA_A
 from ._validate import BETA, ETA, FINITE, NONNEGATIVE, POSITIVE, check, range_problem, range_rule
 
+# The names of HairParams' fields, in order: every place that lists them reads this.
+FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
+
 # pbrt-v3/v4's default hair: eumelanin concentration 1.3 times pbrt's eumelanin coefficients.
-_DEFAULT_SIGMA_A = (1.3 * 0.419, 1.3 * 0.697, 1.3 * 1.37)
+_DEFAULT_SIGMA_A = tuple(DEFAULT_EUMELANIN * c for c in EUMELANIN_SIGMA_A)
 
 
 class HairParams(eqx.Module):
@@ -65,8 +69,7 @@ VALUE_RANGES = {
     "eumelanin": NONNEGATIVE,
     "pheomelanin": NONNEGATIVE,
 }
-_FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
-_FIELD_RULES = tuple((name, range_rule(VALUE_RANGES[name])) for name in _FIELDS)
+_FIELD_RULES = tuple((name, range_rule(VALUE_RANGES[name])) for name in FIELDS)
 
 
 def value_problems(values: dict, prefix: str = "", names: dict = None):

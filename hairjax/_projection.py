@@ -1,4 +1,4 @@
-"""The projection onto the cross-section plane (the seed note, sections 1-2).
+"""The projection onto the cross-section plane (docs/theory.md §1-§2).
 
 Every ray that leaves a cylinder lies on one cone around its axis, so refraction can be done
 in the plane perpendicular to the axis with the Bravais index
@@ -15,12 +15,13 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from ._custom_types import Angle, PerSample, Scalar
 from ._safe import div_by_nonnegative, safe_sqrt
 from ._validate import check_eta, check_theta
 
 
-def bravais_index(theta, eta):
-    """Bravais index eta'(theta) = sqrt(eta^2 - sin^2 theta) / cos theta (seed, section 2).
+def bravais_index(theta: Angle, eta: Scalar) -> PerSample:
+    """Bravais index eta'(theta) = sqrt(eta^2 - sin^2 theta) / cos theta (docs/theory.md §2).
 
     Args:
       theta: inclination of the ray to the normal plane (the seed's gamma), radians, in
@@ -35,8 +36,8 @@ def bravais_index(theta, eta):
     return jnp.sqrt(eta * eta - sin_theta * sin_theta) / cos_theta
 
 
-def anti_bravais_index(theta, eta):
-    """Anti-Bravais index eta''(theta) = eta^2 cos theta / sqrt(eta^2 - sin^2 theta) (seed, section 3).
+def anti_bravais_index(theta: Angle, eta: Scalar) -> PerSample:
+    """Anti-Bravais index eta''(theta) = eta^2 cos theta / sqrt(eta^2 - sin^2 theta) (docs/theory.md §3).
 
     Same arguments as :func:`bravais_index`. eta'' = eta^2 / eta' falls from eta at
     theta = 0 to 0 at |theta| = pi/2; it enters only the parallel Fresnel term.
@@ -63,7 +64,7 @@ class ProjectedRay(NamedTuple):
 
 
 def project(h, sin_theta, cos_theta, eta):
-    """Snell's law in the cross-section plane with the Bravais index (seed, section 2).
+    """Snell's law in the cross-section plane with the Bravais index (docs/theory.md §2).
 
     sin(gamma_t) = h / eta' = h cos(theta) / sqrt(eta^2 - sin^2 theta); written this way it
     stays finite at cos(theta) = 0, where the refracted ray runs along the axis.

@@ -1,7 +1,7 @@
 """Domain-safe elementary functions.
 
 ``jnp.where`` evaluates both branches, so a NaN or Inf in the branch that is not selected
-still reaches the gradient (PHYSICS.md section 5, item 7). Every function here keeps the
+still reaches the gradient (docs/stability.md). Every function here keeps the
 dangerous operation away from its singular point: its argument is itself replaced by a
 harmless value wherever the result is not used (``safe_div``, the atan2 forms), or the
 derivative is written out (``safe_sqrt``'s custom JVP).
@@ -22,12 +22,8 @@ TWO_PI = 2.0 * PI
 _TAN_PI_8 = 0.41421356237309503  # tan(pi/8): the reduced argument of atan lies in [-tan(pi/8), tan(pi/8)]
 
 
-# Both functions below end in their expensive operation (sqrt, divide). XLA on CPU writes an
-# expensive result that several kernels use to memory once, and copies cheap operations such
-# as a select into every kernel that uses them. A select after the sqrt or divide would make
-# each of those kernels read the operands of the select as well: measured in the near-field
-# forward, 142 -> 132 array reads and writes per evaluation, 5-7 % faster
-# (docs/performance.md).
+# Both functions below end in their expensive operation (sqrt, divide), with any select
+# before it (docs/performance.md, Performance invariants: "expensive op last").
 
 
 @jax.custom_jvp
@@ -59,9 +55,9 @@ def _divisor_floor(b):
 def div_by_nonnegative(a, b):
     """a / b for b that is 0 or at least sqrt(finfo.tiny), and 0 where b = 0 (finite gradients).
 
-    The divisor is guarded by max(b, sqrt(tiny)), exact on that domain: a cheap op that XLA
-    copies into each kernel that divides, where :func:`safe_div`'s select of the divisor
-    became a kernel and an array of its own (docs/performance.md). The derivative is written
+    The divisor is guarded by max(b, sqrt(tiny)), exact on that domain, rather than by
+    :func:`safe_div`'s select (docs/performance.md, Performance invariants: "expensive op
+    last"). The derivative is written
     out and masked where b = 0: autodiff of the max form would carry a cotangent times
     1 / sqrt(tiny)^2 (an overflow in float32) into a product with 0 there.
     """
@@ -111,7 +107,7 @@ def _scale_to_unit_binade(a, b, big):
 
 
 def _atan2(y, x, single_use_divide):
-    """atan2(y, x) in (-pi, pi], 0 at the origin; see :func:`atan2` and :func:`atan2_fusable`."""
+    """atan2(y, x) in (-pi, pi], 0 at the origin; see :func:`atan2` and :func:`atan2_single_use`."""
     ax, ay = jnp.abs(x), jnp.abs(y)
     big, small = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
     # u = n / d in [-tan(pi/8), tan(pi/8)]: t = small / big, or (t - 1) / (t + 1) above tan(pi/8).
@@ -148,8 +144,8 @@ def _atan2(y, x, single_use_divide):
 def atan2(y, x):
     """atan2(y, x) in (-pi, pi], as vector arithmetic (no libm call), 0 at the origin.
 
-    XLA on CPU turns ``jnp.arctan2`` into one scalar libm call per element (2-19 ns each,
-    PERFORMANCE-NOTES.md); this form vectorises. Octant reduction to t = min/max in [0, 1],
+    Written as vector arithmetic because XLA on CPU turns ``jnp.arctan2`` into one scalar
+    libm call per element (docs/performance.md). Octant reduction to t = min/max in [0, 1],
     then t > tan(pi/8) is mapped by atan(t) = pi/4 + atan((t - 1) / (t + 1)), and atan on
     the reduced range is a polynomial in u^2 (:func:`_atan_coefficients`), with u formed by
     one divide. Its derivative is the exact (x dy - y dx) / (x^2 + y^2), 0 at the origin.
@@ -158,13 +154,13 @@ def atan2(y, x):
 
 
 @jax.custom_jvp
-def atan2_fusable(y, x):
-    """:func:`atan2` for a result with one consumer: the same angle (float32 max error
-    against NumPy 2.55e-7 against 2.46e-7, float64 8.9e-16 for both), with the polynomial
-    written homogeneously, n H(n^2, d^2) / d^(2K+1), so that its one divide has one use and
-    XLA on CPU fuses it into the consumer instead of writing it to memory. Where the angle
-    has several consumers (gamma_t in every lobe) XLA would then recompute the whole chain
-    in each of them, so :func:`atan2` (whose quotient is written once) is the default."""
+def atan2_single_use(y, x):
+    """:func:`atan2` for a result with one consumer: the same angle to about one ulp of pi,
+    with the polynomial written homogeneously, n H(n^2, d^2) / d^(2K+1), so that its one
+    divide comes last and is fused into that consumer. Where the angle has several consumers
+    (gamma_t in every lobe) the whole chain would be recomputed in each of them, so
+    :func:`atan2` is the default (docs/performance.md, Performance invariants: "single-use
+    atan2")."""
     return _atan2(y, x, True)
 
 
@@ -179,7 +175,7 @@ def _atan2_jvp(fn):
 
 
 atan2.defjvp(_atan2_jvp(atan2))
-atan2_fusable.defjvp(_atan2_jvp(atan2_fusable))
+atan2_single_use.defjvp(_atan2_jvp(atan2_single_use))
 
 
 def safe_asin(x):

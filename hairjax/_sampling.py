@@ -32,8 +32,17 @@ import jax.numpy as jnp
 
 from ._attenuation import attenuation_from_factors, exit_azimuth_kernel, path_factors, residual_from_factors
 from ._azimuthal import azimuthal_scale, sample_trimmed_logistic
-from ._bcsdf import _check_options, azimuthal_attenuated, combine, direction_angles, longitudinal_lobes, tilted
-from ._longitudinal import cos_from_sin, lobe_variance_factor, longitudinal_variance, sample_cos_theta
+from ._bcsdf import attenuated_azimuthal_terms, check_model_options, lobe_sum
+from ._custom_types import Direction, Offset, PerChannel, PerSample, Uniforms, UnitVector
+from ._directions import direction_angles
+from ._longitudinal import (
+    cos_from_sin,
+    lobe_variance_factor,
+    longitudinal_terms,
+    longitudinal_variance,
+    sample_cos_theta,
+    tilted,
+)
 from ._params import HairParams, validate_params
 from ._safe import TWO_PI, safe_div, safe_sqrt
 from ._validate import check_direction, check_h, check_unit_interval
@@ -133,19 +142,22 @@ def mixture_terms(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, *, p_m
     approximation, which its sampler does not realise exactly). ``longitudinal`` is the
     model's lobe in S. Both share the azimuthal terms A_p N_p.
     """
-    an = azimuthal_attenuated(params, sin_o, cos_o, phi, h, p_max=p_max, detector="logistic")
+    an = attenuated_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h, p_max=p_max,
+                                    detector="logistic")
     y = attenuation_luminance(params, sin_o, cos_o, h, p_max=p_max)
 
     def bracket(kind):
-        m = longitudinal_lobes(params, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=kind)
-        return combine(m, an, True)
+        m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
+                               longitudinal=kind)
+        return lobe_sum(m, an, True)
 
     s_pdf = bracket(pdf_longitudinal)
     density = safe_div(luminance(s_pdf), sum(y[1:], y[0]))
     return density, (s_pdf if longitudinal == pdf_longitudinal else bracket(longitudinal))
 
 
-def pdf(params: HairParams, wo, wi, h, *, p_max: int = 3, longitudinal: str = "exact"):
+def pdf(params: HairParams, wo: Direction, wi: Direction, h: Offset, *, p_max: int = 3,
+        longitudinal: str = "exact") -> PerSample:
     """Density of the directions :func:`sample` draws, per unit solid angle of wi, shape (...).
 
     pdf(wi) = sum_p a_p M_p(theta_i; theta_o^(p)) N_p(phi) with d'Eon's exact M_p (module doc).
@@ -160,7 +172,7 @@ def pdf(params: HairParams, wo, wi, h, *, p_max: int = 3, longitudinal: str = "e
       h: offset in [-1, 1], broadcasting with the directions.
       p_max, longitudinal: as :func:`hairjax.bcsdf`.
     """
-    _check_options(p_max, longitudinal, "logistic")
+    check_model_options(p_max, longitudinal, "logistic")
     params = validate_params(params)
     wo, wi, h = check_direction(wo, "wo"), check_direction(wi, "wi"), check_h(h)
     sin_o, cos_o, phi_o = direction_angles(wo)
@@ -169,7 +181,8 @@ def pdf(params: HairParams, wo, wi, h, *, p_max: int = 3, longitudinal: str = "e
     return density
 
 
-def sample(params: HairParams, wo, h, u, *, p_max: int = 3, longitudinal: str = "exact"):
+def sample(params: HairParams, wo: Direction, h: Offset, u: Uniforms, *, p_max: int = 3,
+           longitudinal: str = "exact") -> tuple[UnitVector, PerSample, PerChannel]:
     """Importance-sample wi for the near-field BCSDF (pbrt-v4 ``HairBxDF::Sample_f``).
 
     Args:
@@ -188,7 +201,7 @@ def sample(params: HairParams, wo, h, u, *, p_max: int = 3, longitudinal: str = 
       weight of the sample (the BCSDF is already cosine-weighted). A sample whose pdf
       underflows to 0 (the far tail of a very narrow lobe) has weight 0.
     """
-    _check_options(p_max, longitudinal, "logistic")
+    check_model_options(p_max, longitudinal, "logistic")
     u = jnp.asarray(u)
     if u.ndim < 1 or u.shape[-1] != 4:
         raise ValueError(f"u must have a trailing axis of length 4, got shape {u.shape}")

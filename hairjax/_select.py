@@ -37,7 +37,8 @@ import numpy as np
 
 from . import _compile, _validate
 from ._bcsdf import bcsdf, bcsdf_far
-from ._params import HairParams
+from ._params import FIELDS, HairParams
+from ._tuning import SELECT_PROGRAMS
 
 REFERENCE_P_MAX = 3
 BESSELS = ("exact", "mitsuba", "pbrt")
@@ -106,23 +107,19 @@ def candidates(field: str):
     return sorted(out, key=_proxy_cost)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=SELECT_PROGRAMS)
 def _compiled(config: ModelConfig):
     """``config`` as one jitted program (compiled once per configuration and input shape),
     with :func:`hairjax.compiler_options` as the chunked drivers are: the one program that both
     the error search and :func:`measure_cost` run.
 
-    The search evaluates each candidate on a few parameter samples: op-by-op (eager) dispatch
-    compiles every primitive of the far-field quadrature anew for each order and precision,
-    2.4-5.8 s per candidate on a 2-core VM against 0.8-1.0 s for the whole program under
-    ``jit`` (docs/performance.md).
+    The search evaluates each candidate on a few parameter samples, as one program rather than
+    op by op, whose dispatch would compile every primitive anew for each order and precision.
 
     The input checks are deferred (:func:`hairjax._validate.deferred`), as in the chunked
     drivers, so that the persistent cache can store the programs and the timings carry no host
-    callback (measured on the default configuration, 2^16 pairs, 40 single calls: fastest
-    21.1 against 20.8 ns per pair with the callback, median 24.0 against 29.9). ``.program``
-    is the compiled program itself, returning ``(values, failed)``; calling the result raises
-    on bad input.
+    callback. ``.program`` is the compiled program itself, returning ``(values, failed)``;
+    calling the result raises on bad input.
     """
     program = _compile.jit(_validate.deferred(lambda params, wo, wi, h: config(params, wo, wi, h)))
 
@@ -159,15 +156,12 @@ def probe_pairs(n: int, seed: int = 0):
     return w[0], w[1], rng.uniform(-1.0, 1.0, n)
 
 
-_FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
-
-
 def _params_from_ranges(ranges: dict, pick):
     """HairParams with ``pick(name, lo, hi)`` for every field in ``ranges`` (bounds as float
     arrays, broadcast together) and ``HairParams()``'s value for the others."""
     base = HairParams()
     kw = {}
-    for name in _FIELDS:
+    for name in FIELDS:
         if name in ranges:
             lo, hi = np.broadcast_arrays(*(np.asarray(b, float) for b in ranges[name]))
             kw[name] = pick(name, lo, hi)
@@ -202,8 +196,7 @@ def corner_params(ranges: dict):
 
 def _stack(params_list):
     """Parameter samples stacked on a leading axis, with a unit axis to broadcast over the pairs."""
-    fields = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
-    arrs = {k: np.stack([np.asarray(getattr(p, k), np.float64) for p in params_list]) for k in fields}
+    arrs = {k: np.stack([np.asarray(getattr(p, k), np.float64) for p in params_list]) for k in FIELDS}
     arrs = {k: (a[:, None] if k != "sigma_a" else a[:, None, :]) for k, a in arrs.items()}
     return HairParams(**arrs)
 
@@ -263,10 +256,7 @@ def _as_list(params):
     """A list of unbatched HairParams from a list, or from one HairParams with a leading batch axis."""
     if not isinstance(params, HairParams):
         return list(params)
-    batched = {
-        "eta": np.ndim(params.eta) >= 1, "sigma_a": np.ndim(params.sigma_a) >= 2, "beta_m": np.ndim(params.beta_m) >= 1,
-        "beta_n": np.ndim(params.beta_n) >= 1, "alpha": np.ndim(params.alpha) >= 1,
-    }
+    batched = {k: np.ndim(getattr(params, k)) >= (2 if k == "sigma_a" else 1) for k in FIELDS}
     sizes = {np.shape(getattr(params, k))[0] for k, b in batched.items() if b}
     if not sizes:
         return [params]
@@ -330,7 +320,7 @@ def select_model(
         # The quadrature order sets the far field's error floor (aliasing of narrow lobes): an
         # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
         # is not searched with cruder variants, whose lobe errors come on top. This skips
-        # ~90 % of the candidates, each one far-field compile and call or more.
+        # most of the candidates, each one far-field compile and call or more.
         floor_order = None
         for order in FAR_ORDERS:
             faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, "float64")

@@ -46,7 +46,9 @@ from ._azimuthal import azimuthal_scale
 from ._bcsdf import REFERENCE_ORDER, REFERENCE_PANELS, bcsdf_far
 from ._longitudinal import longitudinal_variance
 from ._params import HairParams, validate_params
-from .io import Measurements, direction
+from ._quadrature import disc_rule, offset_directions
+from ._tuning import SIMULATE_NODE_EVALUATIONS
+from .io import ANGLE_COLUMNS, Measurements, direction
 
 SOURCES = ("model", "reference")
 
@@ -69,7 +71,7 @@ def scan_geometry(
     theta_o_max_deg: float = 80.0,
     exclude_deg: float = 5.0,
 ):
-    """Light and detector angles (radians) of a goniophotometer session.
+    """Light and detector angles (radians) of a goniophotometer measurement.
 
     For every light inclination in ``theta_i_deg`` (light azimuth ``phi_i_deg``): one azimuthal
     scan of ``n_phi`` detector azimuths (uniform over the circle) at each theta_o =
@@ -109,7 +111,7 @@ def scan_geometry(
                 pi_.append(np.full(n_theta, phi_i_deg)), po.append(np.full(n_theta, phi_i_deg + side))
                 scan.append(np.full(n_theta, label)), kind.append(np.ones(n_theta, int))
                 label += 1
-    g = {k: np.concatenate(v) for k, v in zip(("theta_i", "phi_i", "theta_o", "phi_o"), (ti, pi_, to, po))}
+    g = {k: np.concatenate(v) for k, v in zip(ANGLE_COLUMNS, (ti, pi_, to, po))}
     g = {k: np.deg2rad(v) for k, v in g.items()}
     g["phi_o"] = np.angle(np.exp(1j * g["phi_o"]))  # wrap to (-pi, pi]
     g["scan"], g["kind"] = np.concatenate(scan), np.concatenate(kind)
@@ -117,30 +119,6 @@ def scan_geometry(
     wo = np.asarray(direction(g["theta_o"], g["phi_o"]))
     keep = np.sum(wi * wo, axis=-1) < math.cos(math.radians(exclude_deg))
     return {k: v[keep] for k, v in g.items()}
-
-
-def _aperture_stencil(aperture, n_radial: int = 3, n_angular: int = 8):
-    """Offsets (r, psi) and weights of a polar Gauss rule for the mean over a disc of radius ``aperture``."""
-    if aperture == 0.0:
-        return np.zeros(1), np.zeros(1), np.ones(1)
-    x, w = np.polynomial.legendre.leggauss(n_radial)
-    u = 0.5 * (x + 1.0)  # nodes in r^2 / a^2, uniform weight: the area element
-    r = aperture * np.sqrt(u)
-    psi = (np.arange(n_angular) + 0.5) * 2.0 * np.pi / n_angular
-    rr, pp = np.meshgrid(r, psi, indexing="ij")
-    ww = np.repeat(0.5 * w[:, None] / n_angular, n_angular, axis=1)
-    return rr.ravel(), pp.ravel(), ww.ravel()
-
-
-def _offset_directions(theta, phi, r, psi):
-    """Directions at angular distance r from (theta, phi), at position angle psi: (N, S, 3)."""
-    t, p = theta[:, None], phi[:, None]
-    d = np.stack([np.sin(t), np.cos(t) * np.cos(p), np.cos(t) * np.sin(p)], -1)
-    e_t = np.stack([np.cos(t), -np.sin(t) * np.cos(p), -np.sin(t) * np.sin(p)], -1)
-    e_p = np.stack([np.zeros_like(p), -np.sin(p), np.cos(p)], -1)
-    c, s = np.cos(r)[None, :, None], np.sin(r)[None, :, None]
-    out = c * d + s * (np.cos(psi)[None, :, None] * e_t + np.sin(psi)[None, :, None] * e_p)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
 _far_jit = eqx.filter_jit(bcsdf_far)
@@ -153,18 +131,18 @@ def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="q
     relative for beta_n >= 0.2 (tests/test_simulate.py) at a sixteenth of its cost.
     """
     params = validate_params(params)
-    r, psi, w = _aperture_stencil(math.radians(_check_nonneg(aperture_deg, "aperture_deg")))
+    r, psi, w = disc_rule(math.radians(_check_nonneg(aperture_deg, "aperture_deg")))
     dtype = jnp.result_type(params.eta, 1.0)
     ti, pi_ = np.asarray(geometry["theta_i"]), np.asarray(geometry["phi_i"])
     to, po = np.asarray(geometry["theta_o"]), np.asarray(geometry["phi_o"])
     n = ti.shape[0]
     nodes = REFERENCE_ORDER * REFERENCE_PANELS if azimuthal == "reference" else order
-    # Chunks of one shape (one compilation) holding ~2e6 node evaluations each.
-    chunk = int(max(1, min(n, 2_000_000 // (r.size * nodes))))
+    # Chunks of one shape (one compilation) of a bounded number of node evaluations each.
+    chunk = int(max(1, min(n, SIMULATE_NODE_EVALUATIONS // (r.size * nodes))))
     out = []
     for start in range(0, n, chunk):
         sl = np.arange(start, start + chunk) % n
-        wo = _offset_directions(to[sl], po[sl], r, psi)
+        wo = offset_directions(to[sl], po[sl], r, psi)
         wi = np.broadcast_to(np.asarray(direction(ti[sl], pi_[sl]))[:, None, :], wo.shape)
         f = _far_jit(params, jnp.asarray(wo, dtype), jnp.asarray(wi, dtype), azimuthal=azimuthal, order=order)
         out.append(np.einsum("nsc,s->nc", np.asarray(f, dtype=float), w)[: min(chunk, n - start)])
@@ -314,7 +292,7 @@ def add_noise(
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be finite and > 0, got {scale!r}")
     if isinstance(clean, Measurements):
-        geometry = {k: np.asarray(getattr(clean, k)) for k in ("theta_i", "phi_i", "theta_o", "phi_o")}
+        geometry = {k: np.asarray(getattr(clean, k)) for k in ANGLE_COLUMNS}
         channels = clean.channels if channels is None else channels
         clean = np.asarray(clean.value, dtype=float)
     clean = np.asarray(clean, dtype=float)

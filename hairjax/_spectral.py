@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import RGB, Spectrum
+
 VISIBLE_RANGE_NM = (360.0, 780.0)
 OBSERVER = "CIE 1931 2 Degree Standard Observer"
 ILLUMINANT = "D65"
@@ -123,7 +125,7 @@ def white_balance(wavelengths) -> np.ndarray:
     return np.asarray(colour.XYZ_to_RGB(xyz / 100.0, COLOURSPACE), dtype=np.float64)
 
 
-def spectrum_to_rgb(values, wavelengths):
+def spectrum_to_rgb(values: Spectrum, wavelengths) -> RGB:
     """Linear sRGB of a reflectance or transmittance spectrum seen under CIE D65.
 
     Args:

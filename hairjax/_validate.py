@@ -7,17 +7,18 @@ themselves never check: they are called only from validated drivers.
 
 Each rule returns ``(bad, message)``. ``check_*`` applies one rule to its argument;
 :func:`checked` applies many at once to a driver's *result*: one reduction and one
-``error_if`` for all arguments. That matters for speed: separate checks on each input
-split XLA's fused kernel and cost ~50 ns per evaluation of ``bcsdf``, a single check on the
-output ~10 ns (docs/performance.md).
+``error_if`` for all arguments, rather than a check on each input (docs/performance.md,
+Performance invariants: "one check on the output").
 
 A program that holds an ``error_if`` (a host callback) is never stored by jax's persistent
 compilation cache, and calls of it dispatched back to back run slower on CPU, whether the
-check fails or not (measured, 100 calls in a row: 4096 pairs of ``bcsdf`` 430-470 against
-150-160 us per call with the same check returned as an output; 2^18 pairs 4.6-4.8 against
-4.1-4.4 ms; docs/performance.md). hairjax's own compiled drivers therefore trace their
-function under :func:`deferred`, which returns the checks as one boolean output; the host
-raises afterwards with the same error (:func:`raise_failed`).
+check fails or not (docs/performance.md, Performance invariants: "deferred checks").
+hairjax's own compiled drivers therefore trace their function under :func:`deferred`, which
+returns the checks as one boolean output; the host raises afterwards with the same error
+(:func:`raise_failed`).
+
+Static options (ints, names) are checked at trace time by :func:`int_option` and
+:func:`choice_option`, so that every entry point words the error the same way.
 """
 
 import functools
@@ -28,6 +29,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ._thirdparty import current_trace
 
 _HALF_PI = 1.5707963267948966
 
@@ -53,6 +56,22 @@ NONNEGATIVE = Range(lambda x: x >= 0.0, "finite and in [0, inf)")
 POSITIVE = Range(lambda x: x > 0.0, "finite and in (0, inf)")
 BETA = Range(lambda x: (x > 0.0) & (x <= 1.0), "finite and in (0, 1]")
 FINITE = Range(lambda x: x == x, "finite")
+UNIT_INTERVAL = Range(lambda x: (x >= 0.0) & (x <= 1.0), "finite and in [0, 1]")
+COLOR = Range(lambda x: (x > 0.0) & (x <= 1.0), "in (0, 1] (linear, 1 = white)")
+
+
+def int_option(name, value, lo):
+    """A static integer option: a Python int (not a bool) >= ``lo``, or ValueError."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+        raise ValueError(f"{name} must be a Python int >= {lo}, got {value!r}")
+    return value
+
+
+def choice_option(name, value, choices):
+    """A static option that names one of ``choices``, or ValueError."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+    return value
 
 
 def range_rule(rng: Range):
@@ -105,10 +124,9 @@ def flag_failed_direction(value, norm2):
     """``value`` with NaN where ``norm2`` = |w|^2 fails :func:`unit_length_fails`.
 
     For an array of the direction's decode that the kernels read anyway: it then carries the
-    check, and the validation reads it instead of w (:func:`direction_rule` with ``flagged``;
-    3 fewer array reads per direction, and no |w| array; docs/performance.md). Apply it
-    before an expensive op of the decode (a sqrt), not after: XLA on CPU copies a cheap
-    select into every consumer kernel, each of which would then read w again.
+    check, and the validation reads it instead of w (:func:`direction_rule` with ``flagged``).
+    Apply it before an expensive op of the decode (a sqrt), not after (docs/performance.md,
+    Performance invariants: "flagged direction decode").
     """
     return jnp.where(unit_length_fails(norm2), jnp.nan, value)
 
@@ -128,8 +146,7 @@ def direction_rule(w, name, flagged=None):
     return bad, _message(name, "a finite unit vector (|w| = 1 to 1e-3)")
 
 
-def unit_interval_rule(u, name):
-    return ~((u >= 0.0) & (u <= 1.0)), _message(name, "finite and in [0, 1]")
+unit_interval_rule = range_rule(UNIT_INTERVAL)
 
 
 def check(x, rule, *args):
@@ -185,8 +202,8 @@ def checked(out, rules):
     by_shape = {}
     for k, (bad, _) in enumerate(rules):
         by_shape.setdefault(jnp.shape(bad), []).append((k, bad))
-    # int8 codes: the per-sample code array is written and read back by the reduction, a
-    # quarter of the bytes of int32 (rules number far fewer than 127).
+    # int8 codes: a quarter of the bytes of int32 for the per-sample code array (rules number
+    # far fewer than 127).
     code_dtype = jnp.int8 if count < 127 else jnp.int32
     firsts = []
     for items in by_shape.values():
@@ -209,16 +226,6 @@ class _Deferrals(threading.local):
 _deferrals = _Deferrals()
 
 
-def _current_trace():
-    """The trace that jax ops are recorded into now, or None if this jax does not expose it (then
-    nothing is deferred and every check stays in the program: slower, never wrong)."""
-    try:
-        from jax._src import core
-        return core.trace_ctx.trace
-    except (ImportError, AttributeError):
-        return None
-
-
 def _record(bad) -> bool:
     """Hand the scalar flag ``bad`` to the innermost :func:`deferred` call, if the check is traced
     at that call's own level; False otherwise (the caller keeps the check in the program).
@@ -231,7 +238,7 @@ def _record(bad) -> bool:
     if not _deferrals.stack:
         return False
     trace, flags = _deferrals.stack[-1]
-    if trace is None or _current_trace() is not trace:
+    if trace is None or current_trace() is not trace:
         return False
     flags.append(bad)
     return True
@@ -246,7 +253,7 @@ def deferred(fn):
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
         flags = []
-        _deferrals.stack.append((_current_trace(), flags))
+        _deferrals.stack.append((current_trace(), flags))
         try:
             out = fn(*args, **kwargs)
         finally:

@@ -122,11 +122,13 @@ def _parse_init(text):
                 obj = json.load(f)
         except (OSError, json.JSONDecodeError) as e:
             raise InputError(f"--init {text}: cannot read JSON ({e})") from None
+        from . import io
+
         if isinstance(obj, dict) and isinstance(obj.get("params"), dict):
-            obj = obj["params"]
+            return io.result_params(obj, source=text)  # a result file: the record's own reader
         if not isinstance(obj, dict):
             raise InputError(f"--init {text}: expected a JSON object")
-        return {k: v for k, v in obj.items() if k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha_deg", "scale", "eumelanin", "pheomelanin")}
+        return {k: v for k, v in obj.items() if k in io.START_KEYS}
     out = {}
     for part in text.split(";") if ";" in text else _split_pairs(text):
         if not part.strip():
@@ -204,7 +206,7 @@ def cmd_fit(args, progress):
     progress.say(f"wrote {args.out}")
     _print_result(result)
     if args.plot:
-        from ._demo import plot_fit
+        from .plot import plot_fit
 
         with progress.stage(f"plotting {args.plot}"):
             plot_fit(args.plot, data, result, title=os.path.basename(args.data))
@@ -290,9 +292,10 @@ def cmd_export(args, progress):
 
 def cmd_demo(args, progress):
     from . import io
-    from ._demo import BROWN_SCALE, brown_hair, plot_fit
+    from ._demo import BROWN_SCALE, brown_hair
     from ._fit import fit
     from ._simulate import scan_geometry, simulate
+    from .plot import plot_fit
 
     if args.plot:
         _check_out_dir(args.plot, "--plot")

@@ -1,4 +1,4 @@
-"""Compatibility with the hair BSDFs of pbrt-v3 and Mitsuba 3 (PHYSICS.md section 4).
+"""Compatibility with the hair BSDFs of pbrt-v3 and Mitsuba 3 (docs/models.md).
 
 Each function reproduces one peer's conventions on top of hairjax's own kernels, so that
 numbers can be compared with the peer's output and scenes moved between them:
@@ -22,8 +22,8 @@ alpha != 0 and are not reproduced here.
 
 import jax.numpy as jnp
 
-from ._bcsdf import azimuthal_attenuated, combine, longitudinal_lobes
-from ._longitudinal import cos_from_sin
+from ._bcsdf import attenuated_azimuthal_terms, lobe_sum
+from ._longitudinal import cos_from_sin, longitudinal_terms
 from ._params import HairParams, validate_params
 from ._safe import safe_asin, safe_atan2, safe_div, safe_sqrt
 from ._sampling import (
@@ -33,7 +33,7 @@ from ._sampling import (
     mixture_terms,
     sample_lobe,
 )
-from ._validate import check_direction, check_h, check_unit_interval
+from ._validate import check_direction, check_h, check_unit_interval, choice_option
 
 PBRT_P_MAX = 3
 PBRT_BESSEL = ("exact", "pbrt")
@@ -41,8 +41,7 @@ MITSUBA_BESSEL = ("exact", "mitsuba")
 
 
 def _check_bessel(bessel, allowed):
-    if bessel not in allowed:
-        raise ValueError(f"bessel must be one of {allowed}, got {bessel!r}")
+    choice_option("bessel", bessel, allowed)
 
 
 def _divide_by_abs_cos(bracket, w):
@@ -66,9 +65,11 @@ def peer_angles(w):
 
 def _bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, *, bessel):
     """The cosine-weighted bracket of :func:`hairjax.bcsdf` (p_max = 3) from angles."""
-    m = longitudinal_lobes(params, sin_o, cos_o, sin_i, cos_i, p_max=PBRT_P_MAX, longitudinal=bessel)
-    an = azimuthal_attenuated(params, sin_o, cos_o, phi, h, p_max=PBRT_P_MAX, detector="logistic")
-    return combine(m, an, True)
+    m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=PBRT_P_MAX,
+                           longitudinal=bessel)
+    an = attenuated_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h,
+                                    p_max=PBRT_P_MAX, detector="logistic")
+    return lobe_sum(m, an, True)
 
 
 def _pbrt_angles(params, wo, wi, h):
@@ -206,7 +207,7 @@ def mitsuba_eval(params: HairParams, wi, wo, *, bessel: str = "exact"):
 
     Mitsuba replaces NaN / Inf by 0 (e.g. at h = +-1 in float32 with sigma_a = 0); this
     function has no such cases to replace, and its gradients stay finite at low beta_n,
-    where the 1 / (1 + e^{pi/s}) normaliser overflows float32 (PHYSICS.md section 5, item 9).
+    where the 1 / (1 + e^{pi/s}) normaliser overflows float32 (docs/stability.md).
     """
     _check_bessel(bessel, MITSUBA_BESSEL)
     params = validate_params(params)

@@ -2,7 +2,7 @@
 
 All three renderers implement the model hairjax fits (Chiang et al. 2016 with d'Eon's
 longitudinal lobes), with the same roughness maps and the same scale-tilt convention as
-hairjax (theta_o rotated by -2 alpha, +alpha, +4 alpha; PHYSICS.md section 4), so the numbers
+hairjax (theta_o rotated by -2 alpha, +alpha, +4 alpha; docs/models.md), so the numbers
 carry over as they are, with these conversions:
 
 ==================  =================  ====================  =============================
@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from ._color import BLENDER_EUMELANIN_SIGMA_A, BLENDER_PHEOMELANIN_SIGMA_A
+from ._pigments import BLENDER_EUMELANIN_SIGMA_A, BLENDER_PHEOMELANIN_SIGMA_A
 
 FORMATS = ("pbrt", "mitsuba", "blender")
 
@@ -59,7 +59,7 @@ def _values(source):
     """(eta, sigma_a list, beta_m, beta_n, alpha_deg, channels) from a result."""
     from ._fit import FitResult
     from ._params import HairParams
-    from .io import check_result
+    from .io import result_params
 
     if isinstance(source, FitResult):
         source = source.to_dict()
@@ -67,9 +67,8 @@ def _values(source):
         return (float(source.eta), [float(x) for x in np.asarray(source.sigma_a).reshape(-1)], float(source.beta_m),
                 float(source.beta_n), math.degrees(float(source.alpha)), None)
     if isinstance(source, dict):
-        p = check_result(source)["params"]
-        return (float(p["eta"]), [float(x) for x in p["sigma_a"]], float(p["beta_m"]), float(p["beta_n"]),
-                float(p["alpha_deg"]), source.get("channels"))
+        p = result_params(source)
+        return p["eta"], p["sigma_a"], p["beta_m"], p["beta_n"], p["alpha_deg"], source.get("channels")
     raise TypeError(f"expected HairParams, FitResult or a result dict, got {type(source).__name__}")
 
 

@@ -323,6 +323,9 @@ def write_measurements(path, data: Measurements, *, comments=()):
 # --- Results -------------------------------------------------------------------------------
 
 RESULT_PARAM_KEYS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha_deg", "scale")
+RESULT_MELANIN_KEYS = ("eumelanin", "pheomelanin")
+# The values a fit start may take from a result's params block (hairjax fit --init RESULT.json).
+START_KEYS = RESULT_PARAM_KEYS + RESULT_MELANIN_KEYS
 
 
 def write_result(path, result: dict):
@@ -373,13 +376,22 @@ def check_result(result, *, source="<result>"):
     return result
 
 
+def result_params(result, *, source="<result>"):
+    """The checked ``params`` block of a result dict, as Python numbers: the keys of
+    :data:`RESULT_PARAM_KEYS` (sigma_a a list of floats), and the melanin concentrations where
+    present. The one reader of the result record (renderer export, fit starts, the CLI)."""
+    p = check_result(result, source=source)["params"]
+    out = {k: [float(v) for v in p[k]] if k == "sigma_a" else float(p[k]) for k in RESULT_PARAM_KEYS}
+    out.update({k: float(p[k]) for k in RESULT_MELANIN_KEYS if k in p})
+    return out
+
+
 def params_from_result(result):
     """(HairParams, scale) from a result dict (tilt converted from degrees)."""
     from ._params import HairParams
 
-    p = check_result(result)["params"]
+    p = result_params(result)
     params = HairParams.from_degrees(
-        eta=float(p["eta"]), sigma_a=[float(v) for v in p["sigma_a"]], beta_m=float(p["beta_m"]),
-        beta_n=float(p["beta_n"]), alpha_deg=float(p["alpha_deg"]),
+        eta=p["eta"], sigma_a=p["sigma_a"], beta_m=p["beta_m"], beta_n=p["beta_n"], alpha_deg=p["alpha_deg"],
     )
-    return params, float(p["scale"])
+    return params, p["scale"]

@@ -149,8 +149,8 @@ _INSTALL_HINT = (
 
 def _import_mitsuba():
     try:
-        import mitsuba  # noqa: F401
         import drjit  # noqa: F401
+        import mitsuba  # noqa: F401
     except Exception as exc:  # ImportError, or a broken binary wheel
         return None, None, f"{type(exc).__name__}: {exc}"
     return mitsuba, drjit, None

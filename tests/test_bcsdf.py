@@ -96,20 +96,22 @@ def test_far_quadrature_converges_to_reference():
 
 def test_reference_is_converged_at_low_roughness():
     """The reference mode at beta_n = 0.01 changes by < 1e-4 when its nodes are quadrupled."""
-    from hairjax import _bcsdf
+    from hairjax import _bcsdf, _longitudinal
 
     params = hairjax.HairParams(1.55, [0.3], 0.3, 0.01, 0.0)
     wo, wi, _ = _cone_scan(0.2, 61)
     ref = hairjax.bcsdf_far(params, wo, wi, azimuthal="reference")
     sin_o, cos_o, sin_i, cos_i, phi = _angles(wo, wi)
-    m = _bcsdf.longitudinal_lobes(params, sin_o, cos_o, sin_i, cos_i, p_max=3, longitudinal="exact")
-    an = _bcsdf.far_quadrature(params, sin_o, cos_o, phi, p_max=3, detector="logistic", order=16, panels=1024)
-    fine = _bcsdf.combine(m, an, True)
+    m = _longitudinal.longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=3,
+                                         longitudinal="exact")
+    an = _bcsdf.far_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, p_max=3,
+                                    detector="logistic", order=16, panels=1024)
+    fine = _bcsdf.lobe_sum(m, an, True)
     assert float(jnp.max(jnp.abs(fine - ref)) / jnp.max(ref)) < 1e-4
 
 
 def _angles(wo, wi):
-    from hairjax._bcsdf import direction_angles
+    from hairjax._directions import direction_angles
 
     so, co, po = direction_angles(wo)
     si, ci, pi_ = direction_angles(wi)
@@ -123,7 +125,7 @@ def test_directions_are_read_by_angle_not_length(dtype, tol):
     angles of the unit direction, and S of the unit directions (relative ``tol``: a few ulps
     of the angles, times the lobes' slopes; measured 2.6e-6 float32, 4.5e-15 float64). Reading
     sin theta as the raw w.x, as before 2026-12-18, misses by up to the 1e-3 of the length."""
-    from hairjax._bcsdf import direction_angles
+    from hairjax._directions import direction_angles
 
     rng = np.random.default_rng(5)
     wo = _direction(rng.uniform(-1.5, 1.5, 500), rng.uniform(-3, 3, 500))

@@ -14,12 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import rtol_for
 from jax.test_util import check_grads
 
 import hairjax
 from hairjax import _color
-
-from conftest import rtol_for
 
 PBRT_EU = (0.419, 0.697, 1.37)
 PBRT_PHEO = (0.187, 0.4, 1.05)
@@ -130,9 +129,9 @@ def test_blender_constants_are_pbrts_times_one_factor_per_pigment():
 
 def test_melanin_validation_names_the_argument():
     """Negative or non-finite concentrations and out-of-table wavelengths raise, naming the argument."""
-    with pytest.raises(Exception, match="eumelanin must be finite and >= 0"):
+    with pytest.raises(Exception, match=r"eumelanin must be finite and in \[0, inf\)"):
         hairjax.sigma_a_from_melanin(-0.1, 0.0)
-    with pytest.raises(Exception, match="pheomelanin must be finite and >= 0"):
+    with pytest.raises(Exception, match=r"pheomelanin must be finite and in \[0, inf\)"):
         hairjax.sigma_a_from_melanin(1.0, jnp.array([0.0, -1.0]))
     with pytest.raises(Exception, match="eumelanin must be"):
         hairjax.sigma_a_from_melanin(jnp.nan, 0.0, wavelengths=WL31)
@@ -274,7 +273,7 @@ def test_colour_validation_names_the_argument():
             hairjax.sigma_a_from_color(jnp.array([0.5, bad, 0.5]), 0.3)
     with pytest.raises(Exception, match=r"beta_n must be finite and in \(0, 1\]"):
         hairjax.sigma_a_from_color(jnp.array([0.5]), 0.0)
-    with pytest.raises(Exception, match="sigma_a must be finite and >= 0"):
+    with pytest.raises(Exception, match=r"sigma_a must be finite and in \[0, inf\)"):
         hairjax.color_from_sigma_a(jnp.array([-1.0]), 0.3)
     with pytest.raises(ValueError, match="color must have a trailing channel axis"):
         hairjax.sigma_a_from_color(0.5, 0.3)

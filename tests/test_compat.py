@@ -14,12 +14,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import peers
 import pytest
 
 import hairjax
 from hairjax import compat
-
-import peers
 
 _HERE = Path(__file__).resolve().parent
 _CSV_NAME = "pbrt-v3-hair-values.csv"

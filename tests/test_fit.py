@@ -75,13 +75,13 @@ def _assert_targets(r, truth=TRUTH):
 
 
 def test_layout_model_equals_bcsdf_far(dtype):
-    """far_on_layout reproduces bcsdf_far(params, wo, wi) at every sample, in float32 and float64."""
+    """far_field_rows reproduces bcsdf_far(params, wo, wi) at every sample, in float32 and float64."""
     d = _data(0)
     d = hairjax.Measurements(*(jnp.asarray(getattr(d, k), dtype) for k in ("theta_i", "phi_i", "theta_o", "phi_o", "value", "sigma")),
                              channels=d.channels)
     prob = F.fit_problem(d)
     p = jax.tree.map(lambda x: jnp.asarray(x, dtype), TRUTH)
-    f = F.far_on_layout(p.eta, p.sigma_a, p.beta_m, p.beta_n, p.alpha, prob.geometry, 64, 3, "exact", "logistic")
+    f = F.far_field_rows(p.eta, p.sigma_a, p.beta_m, p.beta_n, p.alpha, prob.geometry, 64, 3, "exact", "logistic")
     ref = hairjax.bcsdf_far(p, d.wo, d.wi)
     assert f.dtype == jnp.dtype(dtype)
     tol = 1e-12 if dtype == "float64" else 2e-5
@@ -97,8 +97,8 @@ def test_structured_jacobian_equals_autodiff():
     d = S.add_noise(S.model_values(TRUTH, g, aperture_deg=0.0, order=64), geometry=g, seed=1)
     prob = F.fit_problem(d)
     args = (jnp.asarray(1.55), jnp.asarray([0.5, 0.9, 1.7]), jnp.asarray(0.25), jnp.asarray(0.3), jnp.asarray(0.04))
-    custom = lambda *a: F.far_on_layout(*a, prob.geometry, 32, 3, "exact", "logistic")  # noqa: E731
-    plain = lambda *a: F._far_impl(*a, prob.geometry, 32, 3, "exact", "logistic")  # noqa: E731
+    custom = lambda *a: F.far_field_rows(*a, prob.geometry, 32, 3, "exact", "logistic")  # noqa: E731
+    plain = lambda *a: F._far_field_rows_plain(*a, prob.geometry, 32, 3, "exact", "logistic")  # noqa: E731
     fwd = jax.jit(lambda f: jax.jacfwd(f, argnums=range(5))(*args), static_argnums=0)
     for jc, jp in zip(fwd(custom), fwd(plain)):
         np.testing.assert_allclose(np.asarray(jc), np.asarray(jp), rtol=1e-12, atol=1e-12)

@@ -4,7 +4,15 @@ and is cheaper than the default when the scene allows (dark hair: fewer bounces)
 import numpy as np
 import pytest
 
-from hairjax._select import ModelConfig, _proxy_cost, model_error, probe_pairs, reference_values, sample_params, select_model
+from hairjax._select import (
+    ModelConfig,
+    _proxy_cost,
+    model_error,
+    probe_pairs,
+    reference_values,
+    sample_params,
+    select_model,
+)
 
 DARK = dict(sigma_a=((3.0, 5.0, 8.0), (5.0, 8.0, 12.0)), beta_m=(0.2, 0.4), beta_n=(0.2, 0.4))
 BLOND = dict(sigma_a=((0.05, 0.1, 0.2), (0.1, 0.2, 0.4)), beta_m=(0.15, 0.3), beta_n=(0.2, 0.4))

@@ -9,12 +9,12 @@ projected 2D formulation is exact (the seed note).
 
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import hairjax
+from hairjax import _quadrature
 from hairjax import _simulate as S
 
 
@@ -42,7 +42,7 @@ def test_scan_geometry_is_what_a_goniophotometer_does():
 def test_aperture_rule_integrates_the_disc():
     """The polar Gauss rule: weights sum to 1, mean of r^2 over a disc of radius a is a^2 / 2, of r^4 a^4 / 3."""
     a = 0.02
-    r, psi, w = S._aperture_stencil(a)
+    r, psi, w = _quadrature.disc_rule(a)
     assert math.isclose(w.sum(), 1.0, rel_tol=1e-14)
     assert math.isclose(np.sum(w * r**2), a**2 / 2, rel_tol=1e-12)
     assert math.isclose(np.sum(w * r**4), a**4 / 3, rel_tol=1e-12)

@@ -29,7 +29,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 import hairjax  # noqa: E402
@@ -69,7 +68,7 @@ def main():
         g = geometry_for(n)
         data = hairjax.simulate(TRUTH, g, scale=2.0, noise_relative=0.01, aperture_deg=0.0, seed=1)
         t = time.perf_counter()
-        cold = hairjax.fit(data)
+        hairjax.fit(data)
         t_cold = time.perf_counter() - t
         warm, t_warm = timed(lambda: hairjax.fit(data), args.repeats)
         hairjax.fit(data, START, starts=1)  # compile the from-a-start variant

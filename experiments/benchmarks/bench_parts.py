@@ -17,8 +17,17 @@ from jax.scipy.special import i0e
 
 import hairjax
 from hairjax import _bcsdf as B
-from hairjax._attenuation import PathGeometry
+from hairjax._attenuation import (
+    PathGeometry,
+    absorb,
+    attenuation_from_factors,
+    path_geometry,
+    residual_from_factors,
+)
+from hairjax._azimuthal import near_field_terms
 from hairjax._chunked import FORWARD_CHUNK
+from hairjax._directions import direction_angles, relative_azimuth
+from hairjax._longitudinal import longitudinal_terms
 from hairjax._safe import atan2
 
 N = 1_000_000
@@ -125,22 +134,24 @@ def kernel_unchecked(p, wo, wi, h, drop=()):
     """The near-field kernel without validation; ``drop`` replaces parts by cheap stand-ins
     ("M": every M_p = cos theta_i, "N": every N_p = Re e^{i phi}, "geometry": F, 1 - F and l
     from h alone) to see what each part costs (an ablation, not a model)."""
-    so, co, _ = B.direction_angles(wo)
-    si, ci, _ = B.direction_angles(wi)
-    azimuth = B.relative_azimuth(wo, wi)
+    so, co, _ = direction_angles(wo)
+    si, ci, _ = direction_angles(wi)
+    azimuth = relative_azimuth(wo, wi)
     if "M" in drop:
         m = [ci] * 4
     else:
-        m = B.longitudinal_lobes(p, so, co, si, ci, p_max=3, longitudinal="exact")
+        m = longitudinal_terms(p.beta_m, p.alpha, so, co, si, ci, p_max=3, longitudinal="exact")
     if "N" in drop:
         w = [m_p * azimuth.re for m_p in m[:3]]
     else:
-        w = B.azimuthal_lobes(p, so, co, azimuth, h, p_max=3, detector="logistic", weights=m[:3])
+        w = near_field_terms(p.eta, p.beta_n, so, co, azimuth, h, p_max=3, detector="logistic", weights=m[:3])
     if "geometry" in drop:
         geometry = PathGeometry(0.04 + 0.1 * h * h, 0.96 - 0.1 * h * h, 2.0 - h * h)
     else:
-        geometry = B.path_geometry(h, so, co, p.eta)
-    return B.lobe_sum(p, w, m[3], geometry, True)
+        geometry = path_geometry(h, so, co, p.eta)
+    pf = absorb(geometry, p.sigma_a, channel_axis=True)
+    terms = [attenuation_from_factors(k, pf) for k in range(3)] + [residual_from_factors(3, pf)]
+    return B.lobe_sum(w + [m[3] / (2.0 * np.pi)], terms, True)
 
 
 def main():

@@ -1,0 +1,128 @@
+"""The fit's parameter vector z and its map to physical parameters (docs/fitting.md).
+
+The fit minimises over a well-conditioned vector z (each entry O(1) and without flat regions):
+
+    eta = 1 + exp(z_eta)           sigma_a = exp(z_sigma)       (or melanin: c = exp(z_c))
+    beta = 1 / (1 + exp(-z_beta))  (beta_m and beta_n; ~ log beta for small beta)
+    alpha = z_alpha (radians)      scale = exp(z_scale)
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._color import eumelanin_spectrum, pheomelanin_spectrum
+from .._params import FIELDS
+from .._pigments import EUMELANIN_SIGMA_A, PHEOMELANIN_SIGMA_A
+from .._validate import choice_option
+
+ABSORPTIONS = ("sigma_a", "melanin")
+PARAMETERS = FIELDS + ("scale",)
+MELANIN_PARAMETERS = ("eta", "eumelanin", "pheomelanin", "beta_m", "beta_n", "alpha", "scale")
+MELANIN = ("eumelanin", "pheomelanin")
+
+
+class ParameterVector(eqx.Module):
+    """Static description of the fit's parameter vector z: its slots, which are free, the absorption model."""
+
+    absorption: str = eqx.field(static=True)
+    num_channels: int = eqx.field(static=True)
+    free: tuple = eqx.field(static=True)  # group names
+    melanin_basis: tuple | None = eqx.field(static=True)  # ((C,), (C,)) coefficients
+
+    @property
+    def groups(self):
+        names = MELANIN_PARAMETERS if self.absorption == "melanin" else PARAMETERS
+        sizes = {"sigma_a": self.num_channels}
+        out, k = {}, 0
+        for n in names:
+            out[n] = tuple(range(k, k + sizes.get(n, 1)))
+            k += sizes.get(n, 1)
+        return out
+
+    @property
+    def size(self):
+        return sum(len(v) for v in self.groups.values())
+
+    @property
+    def free_index(self):
+        return tuple(i for n, idx in self.groups.items() if n in self.free for i in idx)
+
+    def labels(self):
+        out = []
+        for n, idx in self.groups.items():
+            out += [n] if len(idx) == 1 else [f"{n}[{k}]" for k in range(len(idx))]
+        return out
+
+    def to_physical(self, z):
+        """Physical parameters (dict of arrays) from the full vector z (..., size)."""
+        g = self.groups
+        at = lambda n: z[..., g[n][0]]  # noqa: E731
+        out = {
+            "eta": 1.0 + jnp.exp(at("eta")),
+            "beta_m": jax.nn.sigmoid(at("beta_m")),
+            "beta_n": jax.nn.sigmoid(at("beta_n")),
+            "alpha": at("alpha"),
+            "scale": jnp.exp(at("scale")),
+        }
+        if self.absorption == "melanin":
+            eu, ph = jnp.exp(at("eumelanin")), jnp.exp(at("pheomelanin"))
+            b_eu, b_ph = (jnp.asarray(b, z.dtype) for b in self.melanin_basis)
+            out["eumelanin"], out["pheomelanin"] = eu, ph
+            out["sigma_a"] = eu[..., None] * b_eu + ph[..., None] * b_ph
+        else:
+            out["sigma_a"] = jnp.exp(z[..., g["sigma_a"][0]:g["sigma_a"][-1] + 1])
+        return out
+
+    def from_physical(self, phys, dtype):
+        """The vector z from a dict of physical values (numbers or arrays; NumPy)."""
+        z = np.zeros(self.size)
+        g = self.groups
+        z[g["eta"][0]] = math.log(max(float(phys["eta"]) - 1.0, 1e-6))
+        for n in ("beta_m", "beta_n"):
+            b = min(max(float(phys[n]), 1e-6), 1.0 - 1e-6)
+            z[g[n][0]] = math.log(b / (1.0 - b))
+        z[g["alpha"][0]] = float(phys["alpha"])
+        z[g["scale"][0]] = math.log(max(float(phys["scale"]), 1e-300))
+        if self.absorption == "melanin":
+            z[g["eumelanin"][0]] = math.log(max(float(phys["eumelanin"]), 1e-6))
+            z[g["pheomelanin"][0]] = math.log(max(float(phys["pheomelanin"]), 1e-6))
+        else:
+            s = np.broadcast_to(np.asarray(phys["sigma_a"], dtype=float), (self.num_channels,))
+            z[g["sigma_a"][0]:g["sigma_a"][-1] + 1] = np.log(np.maximum(s, 1e-6))
+        return jnp.asarray(z, dtype)
+
+
+def _melanin_basis(num_channels, wavelengths):
+    if wavelengths is None:
+        if num_channels != 3:
+            raise ValueError(
+                f"absorption='melanin' needs 3 (RGB) channels or wavelengths=, got {num_channels} channels")
+        return (tuple(EUMELANIN_SIGMA_A), tuple(PHEOMELANIN_SIGMA_A))
+    wl = np.asarray(wavelengths, dtype=float)
+    if wl.shape != (num_channels,):
+        raise ValueError(f"wavelengths must have one entry per channel ({num_channels}), got shape {wl.shape}")
+    if not np.all((wl >= 360) & (wl <= 780)):
+        raise ValueError("wavelengths must be in [360, 780] nm")
+    return (tuple(float(x) for x in eumelanin_spectrum(jnp.asarray(wl))),
+            tuple(float(x) for x in pheomelanin_spectrum(jnp.asarray(wl))))
+
+
+def parameter_vector(num_channels, *, free, absorption, wavelengths) -> ParameterVector:
+    choice_option("absorption", absorption, ABSORPTIONS)
+    names = MELANIN_PARAMETERS if absorption == "melanin" else PARAMETERS
+    if isinstance(free, str):
+        free = tuple(x.strip() for x in free.split(",") if x.strip())
+    free = tuple(free)
+    for f in free:
+        if f not in names:
+            raise ValueError(f"free entries must be among {names} (absorption={absorption!r}), got {f!r}")
+    if not free:
+        raise ValueError("free must name at least one parameter")
+    basis = _melanin_basis(num_channels, wavelengths) if absorption == "melanin" else None
+    return ParameterVector(absorption, num_channels, tuple(n for n in names if n in free), basis)
