@@ -9,6 +9,8 @@ from ._attenuation import attenuation as attenuation
 from ._attenuation import attenuation_residual as attenuation_residual
 from ._attenuation import exit_azimuth as exit_azimuth
 from ._azimuthal import azimuthal_scale as azimuthal_scale
+from ._cross_section import Circle as Circle
+from ._cross_section import Ellipse as Ellipse
 from ._bcsdf import bcsdf as bcsdf
 from ._bcsdf import bcsdf_far as bcsdf_far
 from ._bcsdf import bcsdf_value_and_grad as bcsdf_value_and_grad

@@ -20,10 +20,14 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Angle, Channels, Offset, PerChannel, PerSample, Scalar
+from ._cross_section import Circle, check_cross_section, local_direction, over_orientations, validated
+from ._ellipse import Paths
+from ._ellipse import exit_azimuth as ellipse_exit_azimuth
+from ._ellipse import paths as ellipse_paths
 from ._fresnel import unpolarised
 from ._projection import project
 from ._safe import PI, div_by_nonnegative, safe_asin, safe_atan2, safe_div
-from ._validate import check_eta, check_h, check_sigma_a, check_theta
+from ._validate import check_eta, check_finite, check_h, check_sigma_a, check_theta, int_option
 
 
 class PathFactors(NamedTuple):
@@ -89,9 +93,17 @@ def residual_from_factors(p_max: int, pf: PathFactors):
     in [0, 1]. Written so, it has no 0/0 where F -> 1 and T -> 1 (grazing, sigma_a = 0):
     there q is taken as 1, its limit along sigma_a = 0.
     """
-    denom = pf.one_minus_f + pf.f * pf.one_minus_t
-    q = jnp.where(denom > 0, safe_div(pf.one_minus_f, denom), 1.0)
-    return pf.one_minus_f * pf.f ** (p_max - 1) * pf.t**p_max * q
+    return pf.one_minus_f * pf.f ** (p_max - 1) * pf.t**p_max * escape_fraction(pf.f, pf.one_minus_f, pf.one_minus_t)
+
+
+def escape_fraction(f, one_minus_f, one_minus_t):
+    """q = (1 - F) / ((1 - F) + F (1 - T)): of the light about to cross a chord, the fraction that
+    leaves over all later bounces, sum_j T (F T)^j (1 - F) = T q, if each bounce repeats F and T.
+
+    1 if the denominator is 0 (F = 1 and T = 1: nothing absorbed, so everything leaves in the end).
+    """
+    denom = one_minus_f + f * one_minus_t
+    return jnp.where(denom > 0, safe_div(one_minus_f, denom), 1.0)
 
 
 class FactorPartials(NamedTuple):
@@ -179,6 +191,24 @@ def align_channels(sigma_a, *geometry):
     return (sigma_a, *(jnp.asarray(g)[..., None] for g in geometry))
 
 
+def traced_attenuations(paths: Paths, sigma_a, *, channel_axis: bool = False):
+    """[A_p for p < p_max] and the residual A_{>= p_max} of a traced section (:mod:`hairjax._ellipse`).
+
+    A_p = weight_p exp(-sigma_a L_p). The residual is the power still inside after the last
+    explicit path, times T q for the next chord and interface (:func:`escape_fraction`): exact
+    at sigma_a = 0 (everything inside leaves) and for the circle (every bounce repeats F and T),
+    and otherwise the approximation that later bounces repeat the next one
+    (docs/cross_sections.md §3). With ``channel_axis`` sigma_a's last axis is appended.
+    """
+    ex = (lambda x: jnp.asarray(x)[..., None]) if channel_axis else jnp.asarray  # noqa: E731
+    lobes = [ex(paths.weight[0]) * jnp.ones_like(sigma_a)]
+    lobes += [ex(w) * jnp.exp(-sigma_a * ex(length)) for w, length in zip(paths.weight[1:], paths.length[1:])]
+    x = sigma_a * ex(paths.next_length)
+    q = escape_fraction(ex(paths.next_f), ex(paths.next_one_minus_f), -jnp.expm1(-x))
+    residual = ex(paths.inside) * jnp.exp(-sigma_a * ex(paths.inside_length) - x) * q
+    return lobes, residual
+
+
 def _validated(h, theta, eta, sigma_a):
     h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
     sigma_a = check_sigma_a(sigma_a)
@@ -186,42 +216,83 @@ def _validated(h, theta, eta, sigma_a):
     return h, jnp.sin(theta), jnp.cos(theta), eta, sigma_a
 
 
-def attenuation(p: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels) -> PerChannel:
-    """Attenuation A_p of path p at offset h (docs/theory.md §4).
+def _traced(p_max, h, theta, eta, sigma_a, cross_section, phi):
+    """The ellipse's A_p, p < p_max, and residual (random orientation averaged), channels last."""
+    section = validated(cross_section)
+    h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
+    sigma_a, phi = check_sigma_a(sigma_a), check_finite(phi, "phi")
+    shape = jnp.broadcast_shapes(h.shape, theta.shape, eta.shape, phi.shape, jnp.shape(section.a),
+                                 jnp.shape(section.b))
+    phi = jnp.broadcast_to(phi, shape)
+    cos_theta = jnp.cos(theta)
+
+    def evaluate(w, e):
+        traced = ellipse_paths(p_max, h, w, e.a, e.b, cos_theta, eta)
+        return traced_attenuations(traced, sigma_a, channel_axis=sigma_a.ndim > 0)
+
+    return over_orientations(section, jnp.cos(phi), jnp.sin(phi), evaluate)
+
+
+def attenuation(p: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels, *, cross_section=Circle(),
+                phi: Angle = 0.0) -> PerChannel:
+    """Attenuation A_p of path p at offset h (docs/theory.md §4; docs/cross_sections.md §3).
 
     Args:
       p: path index, a Python int >= 0: 0 = R, 1 = TT, 2 = TRT, ...
-      h: offset, h = sin(gamma_i), in [-1, 1].
+      h: offset in [-1, 1], normalised by the half-width of the section's shadow (for the
+        circle h = sin(gamma_i)).
       theta: inclination of the incident ray to the normal plane, radians, in [-pi/2, pi/2].
       eta: refractive index, >= 1.
-      sigma_a: absorption coefficient per unit fiber radius, >= 0; a scalar or with a
-        trailing channel axis, which the result then ends in.
+      sigma_a: absorption coefficient per unit length (the fiber radius, or the unit of the
+        ellipse's semi-axes), >= 0; a scalar or with a trailing channel axis, which the
+        result then ends in.
+      cross_section: :class:`hairjax.Circle` (default) or :class:`hairjax.Ellipse`.
+      phi: azimuth of the incident direction ``wo`` in the fiber frame, radians (only a
+        non-circular section depends on it).
 
-    Returns A_0 = F, A_p = (1 - F)^2 F^(p-1) T^p, with absorption along the true 3D path.
+    Returns A_0 = F, and for p >= 1 the transmittance of the entry, the reflectances of the
+    p - 1 internal reflections and the transmittance of the exit, with absorption along the
+    true 3D path. On the circle A_p = (1 - F)^2 F^(p-1) T^p.
     """
-    if not isinstance(p, int) or p < 0:
-        raise ValueError(f"p must be a Python int >= 0, got {p!r}")
-    return attenuation_kernel(p, *_validated(h, theta, eta, sigma_a))
+    int_option("p", p, 0)
+    if isinstance(check_cross_section(cross_section), Circle):
+        return attenuation_kernel(p, *_validated(h, theta, eta, sigma_a))
+    lobes, _ = _traced(p + 1, h, theta, eta, sigma_a, cross_section, phi)
+    return lobes[p]
 
 
-def attenuation_residual(p_max: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels) -> PerChannel:
-    """The sum of A_p over all p >= p_max, in closed form; arguments as :func:`attenuation`.
+def attenuation_residual(p_max: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels, *,
+                         cross_section=Circle(), phi: Angle = 0.0) -> PerChannel:
+    """The sum of A_p over all p >= p_max; arguments as :func:`attenuation`.
 
-    p_max is a Python int >= 1. At sigma_a = 0, sum_{p < p_max} A_p plus this is exactly 1.
+    p_max is a Python int >= 1. On the circle it is the geometric series in F T in closed form;
+    on an ellipse, the power inside after path p_max - 1 times the escape fraction of the next
+    bounce (:func:`traced_attenuations`). At sigma_a = 0, sum_{p < p_max} A_p plus this is
+    exactly 1, for every section.
     """
-    if not isinstance(p_max, int) or p_max < 1:
-        raise ValueError(f"p_max must be a Python int >= 1, got {p_max!r}")
-    return residual_kernel(p_max, *_validated(h, theta, eta, sigma_a))
+    int_option("p_max", p_max, 1)
+    if isinstance(check_cross_section(cross_section), Circle):
+        return residual_kernel(p_max, *_validated(h, theta, eta, sigma_a))
+    return _traced(p_max, h, theta, eta, sigma_a, cross_section, phi)[1]
 
 
-def exit_azimuth(p: int, h: Offset, theta: Angle, eta: Scalar) -> PerSample:
-    """Exit azimuth Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi, radians, not wrapped.
+def exit_azimuth(p: int, h: Offset, theta: Angle, eta: Scalar, *, cross_section=Circle(),
+                 phi: Angle = 0.0) -> PerSample:
+    """Exit azimuth Phi(p, h), radians, not wrapped (docs/theory.md §5).
 
     The azimuth of the exit direction minus that of the incident direction ``wo`` (both
-    pointing away from the fiber), in the frame of ``docs/conventions.md``. Arguments as
-    :func:`attenuation`.
+    pointing away from the fiber), in the frame of ``docs/conventions.md``: on the circle
+    2 p gamma_t - 2 gamma_i + p pi; on an ellipse the sum of the signed turns of the ray at
+    its interfaces, which reduces to that. Arguments as :func:`attenuation`; the random
+    orientation (``Ellipse(..., rotation=None)``) has no single exit azimuth.
     """
-    if not isinstance(p, int) or p < 0:
-        raise ValueError(f"p must be a Python int >= 0, got {p!r}")
-    h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
-    return exit_azimuth_kernel(p, h, jnp.sin(theta), jnp.cos(theta), eta)
+    int_option("p", p, 0)
+    if isinstance(check_cross_section(cross_section), Circle):
+        h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
+        return exit_azimuth_kernel(p, h, jnp.sin(theta), jnp.cos(theta), eta)
+    if cross_section.random_orientation:
+        raise ValueError("exit_azimuth needs a fixed rotation: cross_section.rotation is None (random orientation)")
+    section = validated(cross_section)
+    h, theta, eta, phi = check_h(h), check_theta(theta), check_eta(eta), check_finite(phi, "phi")
+    w = local_direction(jnp.cos(phi), jnp.sin(phi), section.rotation)
+    return ellipse_exit_azimuth(p, h, w, section.a, section.b, jnp.cos(theta), eta)

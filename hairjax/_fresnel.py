@@ -68,10 +68,20 @@ def unpolarised(ray: ProjectedRay, cos_theta, eta):
     (so that the quotient rule's D^2 cannot underflow in a derivative), the eta = 1 limit
     F = 0, 1 - F = 1 is taken.
     """
+    return unpolarised_from(cos_theta * ray.cos_gamma_i, ray.eta_cos_theta_t, ray.cos_gamma_t, eta)
+
+
+def unpolarised_from(a, eta_cos_theta_t, cos_gamma_t, eta):
+    """:func:`unpolarised` of an interface given by a = cos(theta) cos(gamma_outside),
+    eta cos(theta_t) and cos(gamma_inside) (Snell's pair of projected angles, docs/theory.md §3).
+
+    The same F for light going in or out (reciprocity), so an interface met from inside uses
+    the angle outside that Snell's law pairs with it; a = 0 (total internal reflection, or
+    grazing) gives F = 1, 1 - F = 0.
+    """
     inv_eta = 1.0 / eta
-    a = cos_theta * ray.cos_gamma_i
     a_s, a_p = a * inv_eta, a * eta
-    b = (ray.eta_cos_theta_t * inv_eta) * ray.cos_gamma_t
+    b = (eta_cos_theta_t * inv_eta) * cos_gamma_t
     u_s, u_p = jnp.square(a_s + b), jnp.square(a_p + b)
     d = u_s * u_p
     nonzero = d > np.sqrt(jnp.finfo(jnp.result_type(d)).tiny)
