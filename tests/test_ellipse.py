@@ -1,0 +1,273 @@
+"""Elliptical cross-sections: the exact 2D trace against the independent 3D ray tracer.
+
+The tracer (hairjax.reference) intersects 3D rays with the elliptical cylinder, refracts with
+vector Snell at the true index and weighs every interaction by the 3D Fresnel equations; it
+shares no code with the projected 2D trace under test, which uses the Bravais index eta' for
+Snell and perpendicular Fresnel and the anti-Bravais eta'' for parallel Fresnel
+(docs/cross_sections.md §2). The tracer's ellipse is not rotated, so a rotated section is
+compared by turning the incident direction the other way (the fiber frame's azimuths shift by
+the rotation, relative azimuths do not).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import hairjax
+from hairjax import reference
+
+RNG = np.random.default_rng(20261219)
+P_MAX = 6
+N = 320  # rays per evaluation: one shape for every test, so that each program compiles once
+
+
+@jax.jit
+def _attenuations(h, theta, eta, sigma_a, section, phi):
+    """[A_0, ..., A_5, A_{>= 3}] of hairjax.attenuation / attenuation_residual, stacked."""
+    lobes = [hairjax.attenuation(p, h, theta, eta, sigma_a, cross_section=section, phi=phi) for p in range(P_MAX)]
+    lobes.append(hairjax.attenuation_residual(3, h, theta, eta, sigma_a, cross_section=section, phi=phi))
+    return jnp.stack(lobes)
+
+
+@jax.jit
+def _lobes(h, theta, eta, sigma_a, section, phi):
+    """[A_0, A_1, A_2, A_{>= 3}] (..., C) and [Phi(0), Phi(1), Phi(2)]: what the BCSDF uses."""
+    lobes = [hairjax.attenuation(p, h, theta, eta, sigma_a, cross_section=section, phi=phi) for p in range(3)]
+    lobes.append(hairjax.attenuation_residual(3, h, theta, eta, sigma_a, cross_section=section, phi=phi))
+    if isinstance(section, hairjax.Ellipse) and section.rotation is None:
+        return jnp.stack(lobes), None
+    return jnp.stack(lobes), jnp.stack([hairjax.exit_azimuth(p, h, theta, eta, cross_section=section, phi=phi)
+                                        for p in range(3)])
+
+
+@jax.jit
+def _azimuths(h, theta, eta, section, phi):
+    """[Phi(0), ..., Phi(5)] of hairjax.exit_azimuth, stacked."""
+    return jnp.stack([hairjax.exit_azimuth(p, h, theta, eta, cross_section=section, phi=phi) for p in range(P_MAX)])
+
+
+SHAPES = 8  # distinct (a, b) of the random cases: the tracer takes one shape per call
+
+
+def _random_cases():
+    """N rays over SHAPES random ellipses (a / b in [0.5, 2]), each ray with its own rotation."""
+    a = np.repeat(RNG.uniform(0.5, 2.0, SHAPES), N // SHAPES)
+    b = a / np.repeat(RNG.uniform(0.5, 2.0, SHAPES), N // SHAPES)
+    rotation = RNG.uniform(-np.pi, np.pi, N)
+    theta = RNG.uniform(-1.45, 1.45, N)
+    phi = RNG.uniform(-np.pi, np.pi, N)
+    h = RNG.uniform(-1.0, 1.0, N)
+    h[:3] = [-1.0, 1.0, 0.0]
+    eta = RNG.uniform(1.05, 2.5, N)
+    sigma_a = RNG.uniform(0.0, 2.0, (N, 3))
+    return a, b, rotation, theta, phi, h, eta, sigma_a
+
+
+def _wo(theta, phi):
+    return np.stack([np.sin(theta), np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], -1)
+
+
+def _trace(a, b, rotation, theta, phi, h, eta, sigma_a, p_max=P_MAX):
+    """hairjax.reference.trace_all of every ray on its unrotated ellipse, the incident azimuth
+    turned by -rotation: throughput (p_max, N, C), wrapped exit azimuth and TIR flags (p_max, N),
+    and the residual (N, C) of all paths p >= p_max."""
+    out = [np.zeros((p_max, N, 3)), np.zeros((p_max, N)), np.zeros((p_max, N), bool), np.zeros((N, 3))]
+    for a0, b0 in dict.fromkeys(zip(a, b)):
+        k = (a == a0) & (b == b0)
+        res = reference.trace_all(_wo(theta[k], phi[k] - rotation[k]), h[k], eta[k], sigma_a[k], p_max,
+                                  shape=reference.Ellipse(a0, b0))
+        out[0][:, k], out[1][:, k], out[2][:, k], out[3][k] = res.throughput, res.phi_diff, res.tir, res.residual
+    return out
+
+
+def test_ellipse_paths_match_the_3d_tracer():
+    """A_p and Phi(p) for p = 0..5 of random ellipses (a/b in [0.5, 2], any rotation, theta up to
+    83 deg, eta in [1.05, 2.5], RGB sigma_a) equal the 3D tracer's to 1e-10 (float64).
+
+    Expected values: hairjax.reference.trace_all on the unrotated Ellipse(a, b) with the
+    incident azimuth turned by -rotation. Phi is compared wrapped (the tracer reports exit
+    directions), where the path leaves (not totally internally reflected).
+    """
+    cases = _random_cases()
+    a, b, rotation, theta, phi, h, eta, sigma_a = cases
+    section = hairjax.Ellipse(a, b, rotation)
+    throughput, phi_diff, tir, _ = _trace(*cases)
+    got = np.asarray(_attenuations(h, theta, eta, sigma_a, section, phi))
+    azimuths = np.asarray(_azimuths(h, theta, eta, section, phi))
+    for p in range(P_MAX):
+        np.testing.assert_allclose(got[p], throughput[p], rtol=0, atol=1e-10, err_msg=f"A_{p}")
+        leaves = ~tir[p]
+        assert leaves.sum() > 100, p
+        wrapped = np.asarray(reference.wrap_angle(azimuths[p] - phi_diff[p]))
+        np.testing.assert_allclose(wrapped[leaves], 0.0, atol=1e-10, err_msg=f"Phi_{p}")
+
+
+def test_ellipse_residual_exact_where_documented():
+    """The residual A_{>= p_max} equals the tracer's sum over all longer paths where its closed
+    form is exact: at sigma_a = 0 (every ray leaves in the end), and for the circle at any
+    sigma_a; elsewhere it is the documented one-bounce closure, within 2e-2 of the tracer on
+    average for light hair (sigma_a = 0.2, aspect 0.6-0.85).
+
+    Expected values: hairjax.reference.trace_all's residual (traced until 1e-15 remains).
+    """
+    a, b, rotation, theta, phi, h, eta, sigma_a = _random_cases()
+    zero = np.zeros((N, 3))
+    got = _attenuations(h, theta, eta, zero, hairjax.Ellipse(a, b, rotation), phi)[-1]
+    want = _trace(a, b, rotation, theta, phi, h, eta, zero, p_max=3)[3]
+    np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-10)
+    # The circle through the general trace, absorbing.
+    ones, zeros = np.ones(N), np.zeros(N)
+    got = _attenuations(h, theta, eta, sigma_a, hairjax.Ellipse(ones, ones, zeros), phi)[-1]
+    want = _trace(ones, ones, zeros, theta, phi, h, eta, sigma_a, p_max=3)[3]
+    np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-10)
+    # An absorbing ellipse: the closure's documented mean error.
+    light = np.full((N, 3), 0.2)
+    for aspect in (0.6, 0.85):
+        got = _attenuations(h, theta, eta, light, hairjax.Ellipse(ones, aspect * ones, zeros), phi)[-1]
+        want = _trace(ones, ones * aspect, zeros, theta, phi, h, eta, light, p_max=3)[3]
+        assert np.mean(np.abs(np.asarray(got) - want)) < 2e-2, aspect
+
+
+@pytest.mark.parametrize("rotation", [0.7, None])
+def test_ellipse_energy_at_zero_absorption(rotation):
+    """At sigma_a = 0 the A_p, p < 3, and the residual sum to 1 for every offset, inclination
+    and rotation, and for the random orientation (closed form: every ray that enters leaves)."""
+    _, _, _, theta, phi, h, eta, _ = _random_cases()
+    zero = np.zeros((N, 3))
+    for aspect in (0.5, 0.85, 1.0, 1.9):
+        section = hairjax.Ellipse(np.ones(N), np.full(N, aspect), None if rotation is None else np.full(N, rotation))
+        lobes, _ = _lobes(h, theta, eta, zero, section, phi)
+        np.testing.assert_allclose(np.asarray(lobes.sum(0)), 1.0, rtol=0, atol=1e-12)
+
+
+def test_unit_ellipse_equals_circle_values_and_gradients():
+    """Ellipse(1, 1) at any rotation and incident azimuth gives the circle's A_p (p = 0..5), the
+    residual and Phi(p) to 1e-12, and the same gradients in h, theta, eta and sigma_a (float64).
+
+    Expected values: the circular kernels (hairjax.Circle(), the default), closed forms of
+    docs/theory.md §4-§5 that share no code with the 2D trace.
+    """
+    _, _, rotation, theta, phi, h, eta, sigma_a = _random_cases()
+    h = np.clip(h, -0.99, 0.99)
+    unit = hairjax.Ellipse(np.ones(N), np.ones(N), rotation)
+    circle = hairjax.Circle()
+    np.testing.assert_allclose(_attenuations(h, theta, eta, sigma_a, unit, phi),
+                               _attenuations(h, theta, eta, sigma_a, circle, phi), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_azimuths(h, theta, eta, unit, phi), _azimuths(h, theta, eta, circle, phi),
+                               rtol=0, atol=1e-12)
+
+    def loss(section, h, theta, eta, sigma_a):
+        lobes, azimuths = _lobes(h, theta, eta, sigma_a, section, phi)
+        return jnp.sum(lobes) + jnp.sum(jnp.sin(azimuths))
+
+    grad = jax.jit(jax.grad(loss, argnums=(1, 2, 3, 4)))
+    for g_e, g_c in zip(grad(unit, h, theta, eta, sigma_a), grad(circle, h, theta, eta, sigma_a)):
+        np.testing.assert_allclose(np.asarray(g_e), np.asarray(g_c), rtol=1e-9, atol=1e-11)
+
+
+def test_ellipse_symmetries():
+    """Turning the ellipse by pi changes nothing; mirroring the section about the incident
+    direction (rotation -> 2 phi - rotation, h -> -h) mirrors the exit azimuths (Phi -> -Phi)
+    and keeps the attenuations. Both are exact symmetries of the geometry."""
+    a, b, rotation, theta, phi, h, eta, sigma_a = _random_cases()
+    base, phi_base = _lobes(h, theta, eta, sigma_a, hairjax.Ellipse(a, b, rotation), phi)
+    turned, phi_turned = _lobes(h, theta, eta, sigma_a, hairjax.Ellipse(a, b, rotation + np.pi), phi)
+    np.testing.assert_allclose(turned, base, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(phi_turned, phi_base, rtol=0, atol=1e-10)
+    mirrored, phi_mirrored = _lobes(-h, theta, eta, sigma_a, hairjax.Ellipse(a, b, 2.0 * phi - rotation), phi)
+    np.testing.assert_allclose(mirrored, base, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(reference.wrap_angle(np.asarray(phi_mirrored + phi_base))), 0.0, atol=1e-10)
+
+
+def _edge_points(dtype):
+    """Edges of the domain, each at four shapes (a = b, flat, tall, large): grazing h, theta near
+    and at pi/2, total internal reflection (high eta at high eccentricity), eta = 1."""
+    h = [-1.0, 1.0, 0.0, 0.999999, -0.5, 0.3, 1.0, 0.7]
+    theta = [0.0, 1.5707, -np.pi / 2 * (1 - 1e-7), 0.3, 1.2, np.pi / 2, 0.9, -0.2]
+    eta = [1.55, 1.0, 2.5, 1.0 + 1e-6, 3.0, 1.55, 1.55, 2.0]
+    rotation = [0.0, 0.3, np.pi / 2, -1.0, 2.0, 0.1, 0.0, 0.5]
+    a = [[1.0], [1.0], [0.5], [2.0]]
+    b = [[1.0], [0.5], [1.0], [1.0]]
+    return [jnp.broadcast_to(jnp.asarray(x, dtype), (4, 8)) for x in (h, theta, eta, rotation, a, b)]
+
+
+@jax.jit
+def _edge_value_and_grad(h, theta, eta, rotation, a, b):
+    def total(h, theta, eta, sigma, a, b, rotation):
+        lobes, azimuths = _lobes(h, theta, eta, sigma, hairjax.Ellipse(a, b, rotation), 0.2)
+        return jnp.sum(lobes) + 1e-3 * jnp.sum(azimuths)
+
+    sigma = jnp.full(h.shape + (2,), 0.3, h.dtype)
+    return jax.value_and_grad(total, argnums=tuple(range(7)))(h, theta, eta, sigma, a, b, rotation)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_ellipse_values_and_gradients_finite_on_edges(dtype):
+    """Values and gradients in eta, sigma_a, a, b, rotation, h and theta are finite at the edges
+    of the domain, in float32 and float64, for A_p, the residual and Phi(p)."""
+    value, grads = _edge_value_and_grad(*_edge_points(dtype))
+    assert value.dtype == dtype and np.isfinite(value)
+    for name, g in zip(("h", "theta", "eta", "sigma_a", "a", "b", "rotation"), grads):
+        assert g.dtype == dtype and np.all(np.isfinite(g)), (dtype, name)
+
+
+def test_ellipse_gradients_match_finite_differences():
+    """jax.test_util.check_grads (forward and reverse, first order) in h, theta, eta, sigma_a,
+    a, b and rotation, inside the domain, float64."""
+    h = jnp.asarray([0.35, -0.6, 0.9])
+    theta, eta, sigma, a, b, rot = (jnp.asarray(x) for x in (0.4, 1.6, [0.5, 0.1], 1.1, 0.8, 0.3))
+
+    @jax.jit
+    def f(h, theta, eta, sigma, a, b, rot):
+        lobes, azimuths = _lobes(h, theta, eta, sigma, hairjax.Ellipse(a, b, rot), -0.6)
+        return jnp.concatenate([lobes.ravel(), azimuths.ravel()])
+
+    check_grads(f, (h, theta, eta, sigma, a, b, rot), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)
+
+
+def test_random_orientation_is_the_width_weighted_average():
+    """rotation=None averages over rotations in [0, pi) weighted by the shadow's half-width
+    H = sqrt(a^2 sin^2 psi + b^2 cos^2 psi), psi the incident azimuth in the ellipse's axes.
+
+    Expected values: the same average formed here from fixed-rotation evaluations at the
+    rule's midpoint nodes.
+    """
+    _, _, _, theta, phi, h, eta, sigma_a = _random_cases()
+    ones = np.ones(N)
+    random = hairjax.Ellipse(ones, 0.7 * ones, None)
+    k = random.orientations
+    nodes = np.pi * (np.arange(k) + 0.5) / k
+    psi = phi[None] - nodes[:, None]
+    width = np.sqrt(np.sin(psi) ** 2 + 0.49 * np.cos(psi) ** 2)
+    each = np.stack([_lobes(h, theta, eta, sigma_a, hairjax.Ellipse(ones, 0.7 * ones, r * ones), phi)[0]
+                     for r in nodes])
+    want = np.sum(width[:, None, :, None] * each, axis=0) / width.sum(0)[None, :, None]
+    np.testing.assert_allclose(_lobes(h, theta, eta, sigma_a, random, phi)[0], want, rtol=1e-12, atol=1e-15)
+
+
+def test_cross_section_errors():
+    """Bad sections are refused with the field and its range: eagerly at construction, and in
+    the program for traced values; a non-section object, or exit_azimuth of the random
+    orientation, raises a ValueError naming the argument."""
+    with pytest.raises(ValueError, match=r"cross_section\.a must be finite and in \(0, inf\)"):
+        hairjax.Ellipse(0.0, 1.0)
+    with pytest.raises(ValueError, match=r"cross_section\.b must be finite and in \(0, inf\)"):
+        hairjax.Ellipse(1.0, np.nan)
+    with pytest.raises(ValueError, match=r"cross_section\.rotation must be finite"):
+        hairjax.Ellipse(1.0, 1.0, np.inf)
+    with pytest.raises(ValueError, match="orientations must be a Python int >= 1"):
+        hairjax.Ellipse(1.0, 1.0, None, orientations=0)
+    with pytest.raises(ValueError, match="cross_section must be hairjax.Circle"):
+        hairjax.attenuation(0, 0.1, 0.2, 1.5, 0.1, cross_section=reference.Ellipse(1.0, 2.0))
+    with pytest.raises(ValueError, match="needs a fixed rotation"):
+        hairjax.exit_azimuth(1, 0.1, 0.2, 1.5, cross_section=hairjax.Ellipse(1.0, 0.5, None))
+
+    @jax.jit
+    def traced(b):
+        return hairjax.attenuation(1, 0.1, 0.2, 1.5, 0.1, cross_section=hairjax.Ellipse(1.0, b))
+
+    assert np.isfinite(traced(0.5))
+    with pytest.raises(Exception, match=r"cross_section\.b must be finite and in \(0, inf\)"):
+        traced(-0.5).block_until_ready()
