@@ -9,8 +9,6 @@ from ._attenuation import attenuation as attenuation
 from ._attenuation import attenuation_residual as attenuation_residual
 from ._attenuation import exit_azimuth as exit_azimuth
 from ._azimuthal import azimuthal_scale as azimuthal_scale
-from ._cross_section import Circle as Circle
-from ._cross_section import Ellipse as Ellipse
 from ._bcsdf import bcsdf as bcsdf
 from ._bcsdf import bcsdf_far as bcsdf_far
 from ._bcsdf import bcsdf_value_and_grad as bcsdf_value_and_grad
@@ -25,6 +23,8 @@ from ._color import sigma_a_from_dye as sigma_a_from_dye
 from ._color import sigma_a_from_fiber_color as sigma_a_from_fiber_color
 from ._color import sigma_a_from_melanin as sigma_a_from_melanin
 from ._compile import compiler_options as compiler_options
+from ._cross_section import Circle as Circle
+from ._cross_section import Ellipse as Ellipse
 from ._fit import FitProblem as FitProblem
 from ._fit import FitResult as FitResult
 from ._fit import fit as fit

@@ -19,8 +19,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._custom_types import Angle, Channels, Offset, PerChannel, PerSample, Scalar
 from ._cross_section import Circle, check_cross_section, local_direction, over_orientations, validated
+from ._custom_types import Angle, Channels, Offset, PerChannel, PerSample, Scalar
 from ._ellipse import Paths
 from ._ellipse import exit_azimuth as ellipse_exit_azimuth
 from ._ellipse import paths as ellipse_paths

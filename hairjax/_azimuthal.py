@@ -181,6 +181,16 @@ def lobe_offset(p: int, rotation: Azimuth, sin_gamma_t, cos_gamma_t):
     return atan2_single_use(im, re)  # its one consumer is the detector
 
 
+def exit_offset(azimuth: Azimuth, exit_y, exit_z):
+    """x_p = phi - Phi_p wrapped to [-pi, pi], from the exit direction (exit_y, exit_z) of path p
+    relative to the incident one (unnormalised: Phi_p is its angle): the angle of
+    e^{i phi} conj(e^{i Phi_p}), one atan2 of a product (the traced sections'
+    :func:`lobe_offset`)."""
+    re = azimuth.re * exit_y + azimuth.im * exit_z
+    im = azimuth.im * exit_y - azimuth.re * exit_z
+    return atan2_single_use(im, re)
+
+
 def detector_around_exit(phi, phi_p, s, kind: str = "logistic"):
     """D(phi - Phi_p) with the difference wrapped to [-pi, pi]: the lobe around exit azimuth Phi_p."""
     return detector_density(wrap_angle(phi - phi_p), s, kind)

@@ -20,11 +20,27 @@ import jax
 import jax.numpy as jnp
 
 from ._adjoint import value_and_param_vjp
-from ._attenuation import absorb, attenuation_from_factors, path_factors, path_geometry, residual_from_factors
-from ._azimuthal import DETECTORS, as_azimuth, azimuthal_scale, near_field_terms
+from ._attenuation import (
+    absorb,
+    attenuation_from_factors,
+    path_factors,
+    path_geometry,
+    residual_from_factors,
+    traced_attenuations,
+)
+from ._azimuthal import (
+    DETECTORS,
+    as_azimuth,
+    azimuthal_scale,
+    detector_density,
+    exit_offset,
+    near_field_terms,
+)
+from ._cross_section import Circle, check_cross_section, over_orientations, section_rules
 from ._custom_types import BCSDFValue, Direction, Offset
-from ._directions import direction_inclination, relative_azimuth
-from ._farfield import circle_paths, convolve
+from ._directions import azimuth_direction, direction_inclination, relative_azimuth
+from ._ellipse import paths as ellipse_paths
+from ._farfield import circle_paths, convolve, traced_paths
 from ._longitudinal import LONGITUDINAL, longitudinal_terms
 from ._marschner import far_roots
 from ._params import HairParams, params_rules
@@ -93,6 +109,38 @@ def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal,
     return lobe_sum(w + [m[p_max] * (1.0 / (2.0 * PI))], terms, residual)
 
 
+def _sample_shape(params, *arrays):
+    """The broadcast shape of the samples (no channel axis): directions' angles, h, parameters."""
+    fields = (params.eta, params.beta_m, params.beta_n, params.alpha)
+    return jnp.broadcast_shapes(*(jnp.shape(x) for x in arrays + fields), jnp.shape(params.sigma_a)[:-1])
+
+
+def _over_section(section, params, wo, arrays, evaluate):
+    """``evaluate(w, e)`` for an elliptical ``section`` seen from ``wo`` (the incident azimuth in
+    its axes), averaged over the orientations if it has none (:func:`over_orientations`)."""
+    shape = _sample_shape(params, *arrays, section.a, section.b)
+    cos_phi_o, sin_phi_o = (jnp.broadcast_to(x, shape) for x in azimuth_direction(wo))
+    return over_orientations(section, cos_phi_o, sin_phi_o, evaluate)
+
+
+def _near_field_traced(params, wo, sin_o, cos_o, sin_i, cos_i, phi, h, section, p_max, longitudinal, detector,
+                       residual):
+    """The near field of a traced (elliptical) section: the lobes of :func:`_near_field`, with
+    A_p and the exit directions from the exact 2D trace (docs/cross_sections.md §3)."""
+    m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
+                           longitudinal=longitudinal)
+    s = azimuthal_scale(params.beta_n)
+
+    def evaluate(w, e):
+        paths = ellipse_paths(p_max, h, w, e.a, e.b, cos_o, params.eta)
+        weights = [detector_density(exit_offset(phi, x.y, x.z), s, detector, weight=m_p)
+                   for x, m_p in zip(paths.exit, m)]
+        lobes, res = traced_attenuations(paths, params.sigma_a, channel_axis=True)
+        return lobe_sum(weights + [m[p_max] * (1.0 / (2.0 * PI))], lobes + [res], residual)
+
+    return _over_section(section, params, wo, (sin_o, sin_i, h), evaluate)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
 def _near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
     """:func:`_near_field` (exact lobe, logistic detector) whose reverse mode is the closed-form adjoint."""
@@ -143,6 +191,7 @@ def bcsdf(
     detector: str = "logistic",
     residual: bool = True,
     gradient: str = "autodiff",
+    cross_section=Circle(),
 ) -> BCSDFValue:
     """Near-field fiber BCSDF, cosine-weighted: the bracket S(wo, wi, h) above, shape (..., C).
 
@@ -162,14 +211,25 @@ def bcsdf(
         parameters through the closed-form adjoint (:mod:`hairjax._adjoint`), cheaper than
         "autodiff" (docs/performance.md); derivatives w.r.t. wo, wi and h, if asked
         for, still by autodiff; forward mode (``jvp``, ``jacfwd``) is not available. Only
-        with longitudinal="exact" and detector="logistic". Values are identical.
+        with longitudinal="exact" and detector="logistic" on the circle. Values are identical.
+      cross_section: :class:`hairjax.Circle` (default) or :class:`hairjax.Ellipse`: an
+        ellipse is traced exactly in the cross-section plane (docs/cross_sections.md), and the
+        result then depends on the azimuths of wo and wi, not only on their difference; h is
+        normalised by the half-width of the section's shadow.
 
-    Integrates to 1 over the sphere of wi when sigma_a = 0 (exact Bessel).
+    Integrates to 1 over the sphere of wi when sigma_a = 0 (exact Bessel), for every section.
     """
     check_model_options(p_max, longitudinal, detector)
     choice_option("gradient", gradient, GRADIENTS)
+    traced = not isinstance(check_cross_section(cross_section), Circle)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
     h = jnp.asarray(h)
+    if traced:
+        if gradient == "closed":
+            raise ValueError("gradient='closed' is written for the circular section; use gradient='autodiff'")
+        value = _near_field_traced(params, jnp.asarray(wo), sin_o, cos_o, sin_i, cos_i, phi, h, cross_section, p_max,
+                                   longitudinal, detector, residual)
+        return checked(value, rules + section_rules(cross_section))
     if gradient == "closed":
         _check_closed(longitudinal, detector)
         return checked(_near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual), rules)
@@ -232,6 +292,7 @@ def bcsdf_far(
     azimuthal: str = "quadrature",
     order: int = 64,
     residual: bool = True,
+    cross_section=Circle(),
 ) -> BCSDFValue:
     """Far-field BCSDF: :func:`bcsdf` averaged over h in [-1, 1], shape (..., C).
 
@@ -244,14 +305,33 @@ def bcsdf_far(
         Phi(p, h) = phi (exact roots, or the paper's cubic approximation of gamma_t), with
         its TRT caustic handling; this is the beta_n -> 0 limit (no azimuthal roughness),
         so it ignores ``detector`` and beta_n (see :mod:`hairjax._marschner`).
-    Other arguments as :func:`bcsdf`.
+    With an :class:`hairjax.Ellipse` ``cross_section`` the average over h (normalised per
+    intercepted width) is of the exactly traced near field (docs/cross_sections.md), with the
+    quadrature modes; the Marschner modes then use Marschner 2003's approximation of an
+    elliptical fiber instead (a modified index for TRT: :mod:`hairjax._marschner`). Other
+    arguments as :func:`bcsdf`.
     """
     check_model_options(p_max, longitudinal, detector)
     choice_option("azimuthal", azimuthal, AZIMUTHAL_FAR)
     int_option("order", order, 1)
+    traced = not isinstance(check_cross_section(cross_section), Circle)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi)
     m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
                            longitudinal=longitudinal)
+    if traced and azimuthal in ("quadrature", "reference"):
+        order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
+        s = azimuthal_scale(params.beta_n)
+        phi_angle = jnp.asarray(phi.angle)[..., None]
+
+        def evaluate(w, e):
+            paths = traced_paths(params.eta, params.sigma_a, cos_o, w, e.a, e.b, p_max=p_max, order=order,
+                                 panels=panels)
+            return lobe_sum(m, [t[..., 0, :] for t in convolve(paths, phi_angle, s, detector=detector)], residual)
+
+        value = _over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
+        return checked(value, rules + section_rules(cross_section))
+    if traced:
+        raise ValueError("the Marschner modes with an elliptical cross_section are not available yet")
     if azimuthal in ("quadrature", "reference"):
         order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
         an = far_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, p_max=p_max,

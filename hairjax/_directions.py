@@ -63,3 +63,13 @@ def relative_azimuth(wo, wi) -> Azimuth:
     re, im = yo * yi + zo * zi, yo * zi - zo * yi
     axial = (re == 0) & (im == 0)
     return Azimuth(jnp.where(axial, 1.0, re), im)
+
+
+def azimuth_direction(w):
+    """(cos phi, sin phi) of directions in pbrt's frame: (w.y, w.z) normalised; (1, 0) along the
+    axis, where phi = 0 as atan2 gives there (what a non-circular section is traced with)."""
+    y, z = w[..., 1], w[..., 2]
+    rho2 = y * y + z * z
+    nonzero = rho2 > 0
+    inv = jnp.where(nonzero, 1.0 / jnp.sqrt(jnp.where(nonzero, rho2, 1.0)), 0.0)
+    return jnp.where(nonzero, y * inv, 1.0), z * inv

@@ -26,10 +26,18 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._attenuation import attenuation_from_factors, exit_azimuth_kernel, path_factors, residual_from_factors
+from ._attenuation import (
+    attenuation_from_factors,
+    exit_azimuth_kernel,
+    path_factors,
+    residual_from_factors,
+    traced_attenuations,
+)
 from ._azimuthal import detector_around_exit
+from ._ellipse import Vec
+from ._ellipse import paths as ellipse_paths
 from ._quadrature import offset_nodes
-from ._safe import PI
+from ._safe import PI, safe_atan2
 
 
 class NodePaths(NamedTuple):
@@ -74,6 +82,23 @@ def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: i
     attenuation = [attenuation_from_factors(p, pf) * weight[:, None] for p in range(p_max)]
     exit_azimuth = [exit_azimuth_kernel(p, h, sin_r, cos_r, eta) for p in range(p_max)]
     return NodePaths(attenuation, exit_azimuth, _residual_integral(pf, weight, p_max))
+
+
+def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, order: int, panels: int = 1) -> NodePaths:
+    """:class:`NodePaths` of an elliptical section (semi-axes a, b), traced on the h nodes.
+
+    ``w``: the unit projected direction toward the light in the ellipse's axes (rows (...,));
+    A_p, Phi(p, h) and the residual from the exact 2D trace (:mod:`hairjax._ellipse`), which
+    depend on the incident azimuth as well as on theta_o. Phi is the wrapped angle of the exit
+    direction (the detector reads wrapped differences only).
+    """
+    h, weight = offset_nodes(order, panels, jnp.result_type(cos_theta_o, eta))
+    ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731 - the node axis
+    paths = ellipse_paths(p_max, h, Vec(ex(w.y), ex(w.z)), ex(a), ex(b), ex(cos_theta_o), ex(eta))
+    lobes, residual = traced_attenuations(paths, sigma_a, channel_axis=True)
+    attenuation = [a_p * weight[:, None] for a_p in lobes]
+    exit_azimuth = [safe_atan2(e.z, e.y) for e in paths.exit]
+    return NodePaths(attenuation, exit_azimuth, jnp.einsum("...kc,k->...c", residual, weight) * (1.0 / (2.0 * PI)))
 
 
 def detector_matrix(phi, exit_azimuth_p, s, detector: str):
