@@ -109,16 +109,16 @@ def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal,
     return lobe_sum(w + [m[p_max] * (1.0 / (2.0 * PI))], terms, residual)
 
 
-def _sample_shape(params, *arrays):
+def sample_shape(params, *arrays):
     """The broadcast shape of the samples (no channel axis): directions' angles, h, parameters."""
     fields = (params.eta, params.beta_m, params.beta_n, params.alpha)
     return jnp.broadcast_shapes(*(jnp.shape(x) for x in arrays + fields), jnp.shape(params.sigma_a)[:-1])
 
 
-def _over_section(section, params, wo, arrays, evaluate):
+def over_section(section, params, wo, arrays, evaluate):
     """``evaluate(w, e)`` for an elliptical ``section`` seen from ``wo`` (the incident azimuth in
     its axes), averaged over the orientations if it has none (:func:`over_orientations`)."""
-    shape = _sample_shape(params, *arrays, section.a, section.b)
+    shape = sample_shape(params, *arrays, section.a, section.b)
     cos_phi_o, sin_phi_o = (jnp.broadcast_to(x, shape) for x in azimuth_direction(wo))
     return over_orientations(section, cos_phi_o, sin_phi_o, evaluate)
 
@@ -138,7 +138,7 @@ def _near_field_traced(params, wo, sin_o, cos_o, sin_i, cos_i, phi, h, section, 
         lobes, res = traced_attenuations(paths, params.sigma_a, channel_axis=True)
         return lobe_sum(weights + [m[p_max] * (1.0 / (2.0 * PI))], lobes + [res], residual)
 
-    return _over_section(section, params, wo, (sin_o, sin_i, h), evaluate)
+    return over_section(section, params, wo, (sin_o, sin_i, h), evaluate)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
@@ -328,7 +328,7 @@ def bcsdf_far(
                                  panels=panels)
             return lobe_sum(m, [t[..., 0, :] for t in convolve(paths, phi_angle, s, detector=detector)], residual)
 
-        value = _over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
+        value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
     if traced:
         raise ValueError("the Marschner modes with an elliptical cross_section are not available yet")

@@ -148,17 +148,14 @@ def local_direction(cos_phi, sin_phi, rotation) -> Vec:
     return Vec(cos_phi * c + sin_phi * s, sin_phi * c - cos_phi * s)
 
 
-def over_orientations(e: Ellipse, cos_phi, sin_phi, evaluate):
-    """``evaluate(w, e)`` in the ellipse's axes, or, for the random orientation, its average over
-    the rotation weighted by the half-width of the shadow (the intercepted width).
+def orientations(e: Ellipse, cos_phi, sin_phi):
+    """The random orientation's nodes: (w, section, weight) with a leading axis of orientations.
 
-    ``cos_phi`` and ``sin_phi`` have the full sample shape (that of the results, without
-    channels). ``evaluate`` returns a pytree of arrays. For the random orientation it is called
-    once with a leading axis of orientations on ``w`` and on the section's semi-axes, against
-    which the other sample arrays broadcast; the average removes that axis.
+    ``w``: the incident direction in the axes of each turned ellipse; ``section``: the ellipse
+    at each node (the semi-axes with a leading axis of one); ``weight``: the normalised
+    half-widths of the shadow (the intercepted widths), summing to 1 over the leading axis.
+    ``cos_phi`` and ``sin_phi`` have the full sample shape.
     """
-    if not e.random_orientation:
-        return evaluate(local_direction(cos_phi, sin_phi, e.rotation), e)
     cos_phi, sin_phi = jnp.asarray(cos_phi), jnp.asarray(sin_phi)
     dtype = jnp.result_type(cos_phi, e.a, e.b)
     lead = max(cos_phi.ndim, jnp.ndim(e.a), jnp.ndim(e.b))
@@ -166,7 +163,21 @@ def over_orientations(e: Ellipse, cos_phi, sin_phi, evaluate):
     w = local_direction(cos_phi, sin_phi, rot)
     inner = _rebuild(e, a=e.a[None], b=e.b[None], rotation=rot)
     weight = half_width(inner.a, inner.b, w)
-    weight = weight / jnp.sum(weight, axis=0, keepdims=True)
+    return w, inner, weight / jnp.sum(weight, axis=0, keepdims=True)
+
+
+def over_orientations(e: Ellipse, cos_phi, sin_phi, evaluate):
+    """``evaluate(w, e)`` in the ellipse's axes, or, for the random orientation, its average over
+    the rotation weighted by the half-width of the shadow (the intercepted width).
+
+    ``cos_phi`` and ``sin_phi`` have the full sample shape (that of the results, without
+    channels). ``evaluate`` returns a pytree of arrays. For the random orientation it is called
+    once with a leading axis of orientations on ``w`` and on the section's semi-axes, against
+    which the other sample arrays broadcast (:func:`orientations`); the average removes that axis.
+    """
+    if not e.random_orientation:
+        return evaluate(local_direction(cos_phi, sin_phi, e.rotation), e)
+    w, inner, weight = orientations(e, cos_phi, sin_phi)
 
     def average(x):
         return jnp.sum(x * weight.reshape(weight.shape + (1,) * (x.ndim - weight.ndim)), axis=0)

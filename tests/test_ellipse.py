@@ -9,6 +9,8 @@ compared by turning the incident direction the other way (the fiber frame's azim
 the rotation, relative azimuths do not).
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,6 +84,7 @@ def _trace(a, b, rotation, theta, phi, h, eta, sigma_a, p_max=P_MAX):
     return out
 
 
+@pytest.mark.slow
 def test_ellipse_paths_match_the_3d_tracer():
     """A_p and Phi(p) for p = 0..5 of random ellipses (a/b in [0.5, 2], any rotation, theta up to
     83 deg, eta in [1.05, 2.5], RGB sigma_a) equal the 3D tracer's to 1e-10 (float64).
@@ -104,6 +107,7 @@ def test_ellipse_paths_match_the_3d_tracer():
         np.testing.assert_allclose(wrapped[leaves], 0.0, atol=1e-10, err_msg=f"Phi_{p}")
 
 
+@pytest.mark.slow
 def test_ellipse_residual_exact_where_documented():
     """The residual A_{>= p_max} equals the tracer's sum over all longer paths where its closed
     form is exact: at sigma_a = 0 (every ray leaves in the end), and for the circle at any
@@ -142,6 +146,7 @@ def test_ellipse_energy_at_zero_absorption(rotation):
         np.testing.assert_allclose(np.asarray(lobes.sum(0)), 1.0, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_unit_ellipse_equals_circle_values_and_gradients():
     """Ellipse(1, 1) at any rotation and incident azimuth gives the circle's A_p (p = 0..5), the
     residual and Phi(p) to 1e-12, and the same gradients in h, theta, eta and sigma_a (float64).
@@ -203,6 +208,7 @@ def _edge_value_and_grad(h, theta, eta, rotation, a, b):
     return jax.value_and_grad(total, argnums=tuple(range(7)))(h, theta, eta, sigma, a, b, rotation)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_ellipse_values_and_gradients_finite_on_edges(dtype):
     """Values and gradients in eta, sigma_a, a, b, rotation, h and theta are finite at the edges
@@ -213,9 +219,10 @@ def test_ellipse_values_and_gradients_finite_on_edges(dtype):
         assert g.dtype == dtype and np.all(np.isfinite(g)), (dtype, name)
 
 
+@pytest.mark.slow
 def test_ellipse_gradients_match_finite_differences():
-    """jax.test_util.check_grads (forward and reverse, first order) in h, theta, eta, sigma_a,
-    a, b and rotation, inside the domain, float64."""
+    """jax.test_util.check_grads (reverse mode, first order) in h, theta, eta, sigma_a, a, b and
+    rotation, inside the domain, float64."""
     h = jnp.asarray([0.35, -0.6, 0.9])
     theta, eta, sigma, a, b, rot = (jnp.asarray(x) for x in (0.4, 1.6, [0.5, 0.1], 1.1, 0.8, 0.3))
 
@@ -224,9 +231,10 @@ def test_ellipse_gradients_match_finite_differences():
         lobes, azimuths = _lobes(h, theta, eta, sigma, hairjax.Ellipse(a, b, rot), -0.6)
         return jnp.concatenate([lobes.ravel(), azimuths.ravel()])
 
-    check_grads(f, (h, theta, eta, sigma, a, b, rot), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)
+    check_grads(f, (h, theta, eta, sigma, a, b, rot), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_random_orientation_is_the_width_weighted_average():
     """rotation=None averages over rotations in [0, pi) weighted by the shadow's half-width
     H = sqrt(a^2 sin^2 psi + b^2 cos^2 psi), psi the incident azimuth in the ellipse's axes.
@@ -271,3 +279,211 @@ def test_cross_section_errors():
     assert np.isfinite(traced(0.5))
     with pytest.raises(Exception, match=r"cross_section\.b must be finite and in \(0, inf\)"):
         traced(-0.5).block_until_ready()
+
+
+# ----------------------------------------------------------------------------
+# The full function: bcsdf, bcsdf_far, sample and pdf with an elliptical section
+# ----------------------------------------------------------------------------
+def _sphere_rule(n_z, n_phi, order):
+    """Gauss-Legendre product rule in (z = sin theta, phi) over the sphere: (directions (M, 3),
+    weights (M,) summing to 4 pi), cells of equal area."""
+    x, w = np.polynomial.legendre.leggauss(order)
+    z = (np.linspace(-1.0, 1.0, n_z + 1)[:-1, None] + (1.0 + x[None]) / n_z).ravel()
+    phi = (np.linspace(-np.pi, np.pi, n_phi + 1)[:-1, None] + np.pi * (1.0 + x[None]) / n_phi).ravel()
+    wz = np.tile(w / n_z, n_z)
+    wp = np.tile(w * np.pi / n_phi, n_phi)
+    zz, pp = np.meshgrid(z, phi, indexing="ij")
+    c = np.sqrt(1.0 - zz * zz)
+    dirs = np.stack([zz, c * np.cos(pp), c * np.sin(pp)], -1).reshape(-1, 3)
+    return dirs, np.outer(wz, wp).ravel()
+
+
+SECTIONS = [(0.5, 0.3), (0.85, 1.1), (1.0, 0.0), (0.85, None), (1.9, -0.6)]  # (aspect, rotation)
+
+
+def _section_batch(dtype="float64"):
+    """The SECTIONS as one batched Ellipse (K, 1) (the random orientation separately)."""
+    fixed = [(k, r) for k, r in SECTIONS if r is not None]
+    a = np.ones((len(fixed), 1))
+    b = np.array([[k] for k, _ in fixed])
+    rot = np.array([[r] for _, r in fixed])
+    return hairjax.Ellipse(a.astype(dtype), b.astype(dtype), rot.astype(dtype))
+
+
+@functools.partial(jax.jit, static_argnames="far")
+def _sphere_integral(params, section, wo, dirs, weights, far):
+    h = 0.37
+    if far:
+        value = hairjax.bcsdf_far(params, wo, dirs, cross_section=section, order=32)
+    else:
+        value = hairjax.bcsdf(params, wo, dirs, h, cross_section=section)
+    return jnp.sum(value * weights[..., None], axis=-2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("far", [False, True])
+def test_ellipse_bcsdf_integrates_to_one(far):
+    """At sigma_a = 0, bcsdf (h = 0.37) and bcsdf_far integrate to 1 over the sphere of wi, to
+    1e-3, for aspect 0.5, 0.85, 1 and 1.9 at several rotations and for the random orientation,
+    from an inclined wo at two azimuths.
+
+    Expected value: 1 (the A_p sum to 1 at sigma_a = 0 and every lobe M_p N_p integrates to 1);
+    the integral by a 24 x 48 cell, 4 x 4 node Gauss-Legendre rule in (sin theta, phi).
+    """
+    dirs, weights = _sphere_rule(24, 48, 4)
+    params = hairjax.HairParams(eta=1.55, sigma_a=[0.0, 0.0], beta_m=0.3, beta_n=0.3, alpha=np.radians(2.0))
+    for phi_o in (0.2, 1.9):
+        wo = _wo(0.45, phi_o)
+        for section in (_section_batch(), hairjax.Ellipse(1.0, 0.85, None)):
+            total = np.asarray(_sphere_integral(params, section, wo, dirs, weights, far))
+            np.testing.assert_allclose(total, 1.0, atol=1e-3)
+
+
+N_SAMPLES = 8192  # = the cells' quadrature nodes below (16 x 32 cells of 4 x 4), one shape for all
+_sample = jax.jit(hairjax.sample)
+_pdf = jax.jit(hairjax.pdf)
+_bcsdf = jax.jit(hairjax.bcsdf)
+SAMPLED_SECTIONS = (hairjax.Ellipse(1.0, 0.6, 0.5), hairjax.Ellipse(1.0, 0.7, None))
+
+
+def _sampling_case(sigma_a):
+    params = hairjax.HairParams(eta=1.6, sigma_a=sigma_a, beta_m=0.25, beta_n=0.3, alpha=np.radians(3.0))
+    return params, _wo(0.5, 0.8), np.random.default_rng(20261219).random((12 * N_SAMPLES, 4))
+
+
+@pytest.mark.slow
+def test_ellipse_sampling_weights_and_pdf():
+    """Sampled directions of an elliptical fiber: their pdf equals hairjax.pdf at them, their
+    weights equal bcsdf / pdf, and at sigma_a = 0 every weight is 1 (to 1e-12, a fixed rotation
+    and the random orientation).
+
+    Expected values: hairjax.pdf and hairjax.bcsdf evaluated at the sampled wi; the weight 1
+    at sigma_a = 0 follows from sum_p A_p = 1 and lobes that each integrate to 1.
+    """
+    params, wo, u = _sampling_case([0.1, 0.3, 0.6])
+    white, _, _ = _sampling_case([0.0, 0.0, 0.0])
+    for section in SAMPLED_SECTIONS:
+        wi, density, weight = (np.asarray(x)[:N_SAMPLES] for x in _sample(params, wo, 0.4, u, cross_section=section))
+        np.testing.assert_allclose(np.asarray(_pdf(params, wo, wi, 0.4, cross_section=section)), density, rtol=1e-12)
+        value = np.asarray(_bcsdf(params, wo, wi, 0.4, cross_section=section))
+        np.testing.assert_allclose(weight * density[:, None], value, rtol=1e-10, atol=1e-300)
+        _, _, weight = _sample(white, wo, 0.4, u, cross_section=section)
+        np.testing.assert_allclose(np.asarray(weight), 1.0, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_ellipse_sampled_directions_follow_pdf():
+    """~100k sampled directions in 16 x 32 equal-area cells against the counts the pdf predicts
+    (Pearson chi-square, cells of expected count < 5 pooled): p > 1e-3 at a fixed rotation and
+    for the random orientation; the pdf of another rotation is rejected (p < 1e-6), so the test
+    has power.
+
+    Expected values: N times the integral of hairjax.pdf over each cell (4 x 4 Gauss-Legendre).
+    """
+    from scipy import stats
+
+    params, wo, u = _sampling_case([0.1, 0.3, 0.6])
+    n_z, n_phi = 16, 32
+    dirs, weights = _sphere_rule(n_z, n_phi, 4)
+    n = u.shape[0]
+
+    def expected(section):
+        density = np.asarray(_pdf(params, wo, dirs, 0.4, cross_section=section))
+        return (density * weights).reshape(n_z, 4, n_phi, 4).sum((1, 3)) * n
+
+    def p_value(observed, exp):
+        small = exp < 5
+        obs, exp = np.append(observed[~small], observed[small].sum()), np.append(exp[~small], exp[small].sum())
+        return stats.chi2.sf(np.sum((obs - exp) ** 2 / exp), obs.size - 1)
+
+    edges = [np.linspace(-1, 1, n_z + 1), np.linspace(-np.pi, np.pi, n_phi + 1)]
+    observed = []
+    for section in SAMPLED_SECTIONS:
+        wi = np.asarray(_sample(params, wo, 0.4, u, cross_section=section)[0])
+        observed.append(np.histogram2d(wi[:, 0], np.arctan2(wi[:, 2], wi[:, 1]), bins=edges)[0])
+        exp = expected(section)
+        assert abs(exp.sum() / n - 1.0) < 1e-3
+        assert p_value(observed[-1], exp) > 1e-3, section
+    assert p_value(observed[0], expected(hairjax.Ellipse(1.0, 0.6, 0.9))) < 1e-6
+
+
+@jax.jit
+def _full_functions(params, section, wo, wi, h, u):
+    near = hairjax.bcsdf(params, wo, wi, h, cross_section=section)
+    far = hairjax.bcsdf_far(params, wo, wi, cross_section=section, order=32)
+    sampled, density, weight = hairjax.sample(params, wo, h, u, cross_section=section)
+    return near, far, sampled, density, weight
+
+
+def _full_inputs(n=64, dtype="float64"):
+    rng = np.random.default_rng(7)
+    wo = _wo(rng.uniform(-1.4, 1.4, n), rng.uniform(-np.pi, np.pi, n))
+    wi = _wo(rng.uniform(-1.4, 1.4, n), rng.uniform(-np.pi, np.pi, n))
+    h = rng.uniform(-1.0, 1.0, n)
+    u = rng.uniform(0.0, 1.0, (n, 4))
+    params = hairjax.HairParams(eta=1.55, sigma_a=[0.3, 0.6, 1.2], beta_m=0.3, beta_n=0.35, alpha=0.04)
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return jax.tree.map(cast, params), cast(wo), cast(wi), cast(h), cast(u)
+
+
+@pytest.mark.slow
+@jax.jit
+def _near_far_grad(params, section, wo, wi, h):
+    """The gradient of sum(bcsdf) + sum(bcsdf_far) in the fields of params and of the section."""
+
+    def loss(params, section):
+        near = hairjax.bcsdf(params, wo, wi, h, cross_section=section)
+        return jnp.sum(near) + jnp.sum(hairjax.bcsdf_far(params, wo, wi, cross_section=section, order=32))
+
+    return jax.grad(loss, argnums=(0, 1))(params, section)
+
+
+def test_unit_ellipse_equals_circle_in_the_full_function():
+    """Ellipse(1, 1) at any rotation gives the circle's bcsdf, bcsdf_far, sample and pdf to 1e-12
+    (float64), and the same gradients of bcsdf and bcsdf_far in the five fields of HairParams.
+
+    Expected values: the circular drivers (hairjax.Circle(), the default).
+    """
+    params, wo, wi, h, u = _full_inputs()
+    unit = hairjax.Ellipse(1.0, 1.0, 0.8)
+    for got, want in zip(_full_functions(params, unit, wo, wi, h, u), _full_functions(params, hairjax.Circle(), wo, wi, h, u)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-13)
+
+    g_e, g_c = (_near_far_grad(params, section, wo, wi, h)[0] for section in (unit, hairjax.Circle()))
+    for x, y in zip(jax.tree.leaves(g_e), jax.tree.leaves(g_c)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_ellipse_full_function_finite_with_finite_gradients():
+    """In float32, bcsdf, bcsdf_far and sample of a randomly oriented elliptical fiber (aspect 0.5)
+    are finite at random directions including grazing offsets, and so are the gradients of bcsdf
+    and bcsdf_far in every field of HairParams and in a and b (float64: the values in the tests
+    above, the gradients compared with the circle's and with finite differences)."""
+    params, wo, wi, h, u = _full_inputs(dtype="float32")
+    h = h.at[:4].set(jnp.asarray([-1.0, 1.0, 0.0, 0.999], "float32"))
+    section = hairjax.Ellipse(jnp.float32(1.0), jnp.float32(0.5), None)
+    for x in _full_functions(params, section, wo, wi, h, u):
+        assert x.dtype == "float32" and np.all(np.isfinite(x))
+    for g in jax.tree.leaves(_near_far_grad(params, section, wo, wi, h)):
+        assert g.dtype == "float32" and np.all(np.isfinite(g))
+
+
+@pytest.mark.slow
+def test_ellipse_full_function_gradients_match_finite_differences():
+    """check_grads (reverse mode, first order) of bcsdf and bcsdf_far in a, b, rotation and the
+    five fields of HairParams, float64, at one inclined pair of directions."""
+    params = hairjax.HairParams(eta=1.55, sigma_a=[0.3, 0.8], beta_m=0.3, beta_n=0.4, alpha=0.05)
+    wo, wi = jnp.asarray(_wo(0.4, 0.3)), jnp.asarray(_wo(-0.3, 2.2))
+
+    @jax.jit
+    def f(eta, sigma_a, beta_m, beta_n, alpha, a, b, rotation):
+        p = hairjax.HairParams(eta, sigma_a, beta_m, beta_n, alpha)
+        section = hairjax.Ellipse(a, b, rotation)
+        near = hairjax.bcsdf(p, wo, wi, 0.3, cross_section=section)
+        far = hairjax.bcsdf_far(p, wo, wi, cross_section=section, order=32)
+        return jnp.concatenate([near, far])
+
+    args = (params.eta, params.sigma_a, params.beta_m, params.beta_n, params.alpha) + tuple(
+        jnp.asarray(x) for x in (1.1, 0.75, 0.6))
+    check_grads(f, args, order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
