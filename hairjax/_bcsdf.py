@@ -42,7 +42,7 @@ from ._directions import azimuth_direction, direction_inclination, relative_azim
 from ._ellipse import paths as ellipse_paths
 from ._farfield import circle_paths, convolve, traced_paths
 from ._longitudinal import LONGITUDINAL, longitudinal_terms
-from ._marschner import far_roots
+from ._marschner import eccentric_index, far_roots
 from ._params import HairParams, params_rules
 from ._safe import PI
 from ._validate import checked, choice_option, direction_rule, h_rule, int_option
@@ -308,8 +308,9 @@ def bcsdf_far(
     With an :class:`hairjax.Ellipse` ``cross_section`` the average over h (normalised per
     intercepted width) is of the exactly traced near field (docs/cross_sections.md), with the
     quadrature modes; the Marschner modes then use Marschner 2003's approximation of an
-    elliptical fiber instead (a modified index for TRT: :mod:`hairjax._marschner`). Other
-    arguments as :func:`bcsdf`.
+    elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
+    index replaced by eta* interpolated with cos 2 phi_h (:func:`hairjax._marschner.eccentric_index`).
+    Other arguments as :func:`bcsdf`.
     """
     check_model_options(p_max, longitudinal, detector)
     choice_option("azimuthal", azimuthal, AZIMUTHAL_FAR)
@@ -331,7 +332,23 @@ def bcsdf_far(
         value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
     if traced:
-        raise ValueError("the Marschner modes with an elliptical cross_section are not available yet")
+        cubic = azimuthal == "marschner_cubic"
+        # phi_h = (phi_i + phi_o) / 2 in the ellipse's axes, up to pi (which cos 2 phi_h ignores).
+        cos_phi_o, sin_phi_o = azimuth_direction(jnp.asarray(wo))
+        half = as_azimuth(0.5 * phi.angle)
+        cos_h, sin_h = cos_phi_o * half.re - sin_phi_o * half.im, sin_phi_o * half.re + cos_phi_o * half.im
+
+        def evaluate(w, e):
+            del w  # the root sum is the circle's; only eta* depends on the orientation
+            c, s2 = jnp.cos(e.rotation), jnp.sin(e.rotation)
+            u, v = cos_h * c + sin_h * s2, sin_h * c - cos_h * s2  # the half-angle direction in the ellipse's axes
+            eta_trt = eccentric_index(params.eta, e.a / e.b, u * u - v * v)
+            an = far_roots(params.eta, params.sigma_a, sin_o, cos_o, phi.angle, p_max=p_max, cubic=cubic, order=order,
+                           eta_trt=eta_trt)
+            return lobe_sum(m, an, residual)
+
+        value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
+        return checked(value, rules + section_rules(cross_section))
     if azimuthal in ("quadrature", "reference"):
         order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
         an = far_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, p_max=p_max,

@@ -125,25 +125,48 @@ def _smoothstep(a, b, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-def far_roots(eta, sigma_a, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caustic=True, order=64):
-    """[N_p A_p integrated over h, by Marschner's root sum] per lobe, and the residual.
+def eccentric_index(eta, ratio, cos_2phi_h):
+    """Marschner 2003's index eta* for the TRT lobe of an elliptical fiber (their section 4.3).
 
-    Each term has shape (..., C). The residual (1/2 int A_res dh) / (2 pi) is smooth in h
-    and integrated by Gauss-Legendre in gamma with ``order`` nodes
-    (:func:`hairjax._farfield.residual_term`).
+    eta*_1 = 2 (eta - 1) r^2 - eta + 2, eta*_2 = 2 (eta - 1) / r^2 - eta + 2 and
+    eta* = (eta*_1 + eta*_2) / 2 + cos(2 phi_h) (eta*_1 - eta*_2) / 2, with r the ratio of the
+    semi-axis from which the half-angle azimuth phi_h is measured to the other one (hairjax's
+    ``Ellipse(a, b, rotation)``: r = a / b, phi_h measured from the a axis; the reading whose
+    caustics agree with the exact trace at small eccentricity, docs/cross_sections.md §5).
     """
+    r2 = ratio * ratio
+    first = 2.0 * (eta - 1.0) * r2 - eta + 2.0
+    second = 2.0 * (eta - 1.0) / r2 - eta + 2.0
+    return 0.5 * (first + second) + 0.5 * cos_2phi_h * (first - second)
+
+
+def _bravais(eta, cos_theta_o):
     # eta' = sqrt(1 + (eta^2 - 1) / cos^2 theta) >= 1: exactly 1 for eta = 1, where
     # sqrt(eta^2 - sin^2) / cos would be 0/0; cos^2 is floored at eps (|cos| < 3.5e-4 in
     # float32, within 0.02 deg of grazing) so that eta' and its derivative stay finite.
     eps = float(np.finfo(jnp.result_type(cos_theta_o, eta)).eps)
-    eta_p = jnp.sqrt(1.0 + (eta * eta - 1.0) / jnp.maximum(cos_theta_o * cos_theta_o, eps))
+    return jnp.sqrt(1.0 + (eta * eta - 1.0) / jnp.maximum(cos_theta_o * cos_theta_o, eps))
+
+
+def far_roots(eta, sigma_a, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caustic=True, order=64,
+              eta_trt=None):
+    """[N_p A_p integrated over h, by Marschner's root sum] per lobe, and the residual.
+
+    Each term has shape (..., C). The residual (1/2 int A_res dh) / (2 pi) is smooth in h
+    and integrated by Gauss-Legendre in gamma with ``order`` nodes
+    (:func:`hairjax._farfield.residual_term`). ``eta_trt``: the index of the TRT lobe, in
+    place of eta (Marschner's elliptical fiber, :func:`eccentric_index`).
+    """
+    eta_trt = eta if eta_trt is None else eta_trt
 
     def a_p(p, gamma):
-        pf = path_factors(jnp.sin(gamma), sin_theta_o, cos_theta_o, eta, sigma_a, channel_axis=True)
+        index = eta_trt if p == 2 else eta
+        pf = path_factors(jnp.sin(gamma), sin_theta_o, cos_theta_o, index, sigma_a, channel_axis=True)
         return attenuation_from_factors(p, pf)
 
     terms = []
     for p in range(p_max):
+        eta_p = _bravais(eta_trt if p == 2 else eta, cos_theta_o)
         n = 0.0
         for gamma, valid, dphi in roots(p, phi, eta_p, cubic=cubic):
             # A_p / |2 dPhi/dh| = A_p cos(gamma) / (2 |dPhi/dgamma|)
