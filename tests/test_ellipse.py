@@ -487,3 +487,64 @@ def test_ellipse_full_function_gradients_match_finite_differences():
     args = (params.eta, params.sigma_a, params.beta_m, params.beta_n, params.alpha) + tuple(
         jnp.asarray(x) for x in (1.1, 0.75, 0.6))
     check_grads(f, args, order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def _trimmed_logistic_samples(rng, s, n):
+    """Draws of the logistic of scale s restricted to [-pi, pi] (inverse CDF, NumPy)."""
+    lo, hi = 1.0 / (1.0 + np.exp(np.pi / s)), 1.0 / (1.0 + np.exp(-np.pi / s))
+    y = lo + rng.uniform(0.0, 1.0, n) * (hi - lo)
+    return -s * np.log(1.0 / y - 1.0)
+
+
+@pytest.mark.slow
+def test_far_field_lobes_match_traced_histograms():
+    """At low roughness (beta_n = 0.05) the far field's azimuthal lobes [N_p A_p](phi), p = R, TT,
+    TRT, integrated over 10-degree bins, match histograms of 2e5 rays traced in 3D through
+    ellipses of aspect 0.6 and 0.85 at three rotations, within the histograms' noise: over all
+    bins chi-square / dof < 1.3 (4 sigma for its 373 bins) and no bin beyond 4.5 standard errors. This includes the TRT
+    caustics, which move and split with the rotation.
+
+    Expected values: hairjax.reference.trace_all with h uniform in [-1, 1]; each ray's exit
+    azimuth is spread by a draw of the trimmed logistic of the model's scale s, so that the
+    histogram estimates (1/2) int A_p(h) int_bin D(phi - Phi_p(h)) dphi dh exactly. The model
+    side is the reference rule over h (256 x 16 nodes) and 32 Gauss-Legendre nodes per bin.
+    """
+    from hairjax._azimuthal import azimuthal_scale
+    from hairjax._ellipse import Vec
+    from hairjax._farfield import convolve, traced_paths
+
+    eta, sigma, theta_o, phi_o, n = 1.55, 0.2, 0.3, 0.4, 200_000
+    s = float(azimuthal_scale(0.05))
+    edges = np.radians(np.arange(-180, 181, 10))
+    x, w8 = np.polynomial.legendre.leggauss(32)  # per bin: the lobes are 0.6 deg wide
+    half = 0.5 * np.diff(edges)[0]
+    phi_nodes = (0.5 * (edges[1:] + edges[:-1]))[:, None] + half * x[None]
+    rng = np.random.default_rng(20261219)
+    chi2, dof, worst = 0.0, 0, 0.0
+    for aspect in (0.6, 0.85):
+        for rotation in (0.0, 0.6, 1.3):
+            # The tracer: unrotated ellipse, incident azimuth turned by -rotation.
+            h = rng.uniform(-1.0, 1.0, n)
+            res = reference.trace_all(_wo(theta_o, phi_o - rotation) * np.ones((n, 1)), h, eta, sigma, 3,
+                                      shape=reference.Ellipse(1.0, aspect))
+            # The model: the far-field kernel's lobes at the bins' nodes.
+            psi = phi_o - rotation
+            paths = traced_paths(jnp.asarray(eta), jnp.asarray([sigma]), jnp.asarray(np.cos(theta_o)),
+                                 Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))), 1.0, aspect,
+                                 p_max=3, order=16, panels=256)
+            lobes = convolve(paths, jnp.asarray(phi_nodes.ravel()), jnp.asarray(s), detector="logistic")
+            for p in range(3):
+                model = (np.asarray(lobes[p])[:, 0].reshape(phi_nodes.shape) * w8 * half).sum(1)
+                spread = reference.wrap_angle(res.phi_diff[p] + _trimmed_logistic_samples(rng, s, n))
+                weight = np.where(res.tir[p], 0.0, res.throughput[p])
+                counts = np.histogram(spread, bins=edges, weights=weight)[0] / n
+                second = np.histogram(spread, bins=edges, weights=weight * weight)[0] / n
+                stderr = np.sqrt(np.maximum(second - counts * counts, 0.0) / n)
+                used = stderr > 0
+                z = (model[used] - counts[used]) / stderr[used]
+                chi2, dof = chi2 + np.sum(z * z), dof + used.sum()
+                worst = max(worst, np.max(np.abs(z)))
+                # Bins without traced rays carry (almost) nothing in the model either.
+                assert np.all(model[~used] < 1e-4), (aspect, rotation, p)
+    assert chi2 / dof < 1.3, chi2 / dof
+    assert worst < 4.5, worst
