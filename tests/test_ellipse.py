@@ -501,8 +501,8 @@ def test_far_field_lobes_match_traced_histograms():
     """At low roughness (beta_n = 0.05) the far field's azimuthal lobes [N_p A_p](phi), p = R, TT,
     TRT, integrated over 10-degree bins, match histograms of 2e5 rays traced in 3D through
     ellipses of aspect 0.6 and 0.85 at three rotations, within the histograms' noise: over all
-    bins chi-square / dof < 1.3 (4 sigma for its 373 bins) and no bin beyond 4.5 standard errors. This includes the TRT
-    caustics, which move and split with the rotation.
+    bins chi-square / dof < 1.3 (4 sigma for its 373 bins) and no bin beyond 4.5 standard
+    errors. This includes the TRT caustics, which move and split with the rotation.
 
     Expected values: hairjax.reference.trace_all with h uniform in [-1, 1]; each ray's exit
     azimuth is spread by a draw of the trimmed logistic of the model's scale s, so that the
