@@ -35,6 +35,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 FIG = os.path.join(ROOT, "docs", "figures")
 sys.path.insert(0, os.path.join(ROOT, "experiments", "benchmarks"))
 import _results  # noqa: E402
+
 FLOOR = 1e-3
 EU = np.array([0.419, 0.697, 1.37])
 PARAM_SETS = {
