@@ -23,7 +23,7 @@ from ._custom_types import Angle, Channels, Offset, PerChannel, PerSample, Scala
 from ._fresnel import unpolarised
 from ._projection import project
 from ._safe import PI, div_by_nonnegative, safe_asin, safe_atan2, safe_div
-from ._validate import check_eta, check_h, check_sigma_a, check_theta
+from ._validate import check_eta, check_h, check_sigma_a, check_theta, int_option
 
 
 class PathFactors(NamedTuple):
@@ -199,8 +199,7 @@ def attenuation(p: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels)
 
     Returns A_0 = F, A_p = (1 - F)^2 F^(p-1) T^p, with absorption along the true 3D path.
     """
-    if not isinstance(p, int) or p < 0:
-        raise ValueError(f"p must be a Python int >= 0, got {p!r}")
+    int_option("p", p, 0)
     return attenuation_kernel(p, *_validated(h, theta, eta, sigma_a))
 
 
@@ -209,8 +208,7 @@ def attenuation_residual(p_max: int, h: Offset, theta: Angle, eta: Scalar, sigma
 
     p_max is a Python int >= 1. At sigma_a = 0, sum_{p < p_max} A_p plus this is exactly 1.
     """
-    if not isinstance(p_max, int) or p_max < 1:
-        raise ValueError(f"p_max must be a Python int >= 1, got {p_max!r}")
+    int_option("p_max", p_max, 1)
     return residual_kernel(p_max, *_validated(h, theta, eta, sigma_a))
 
 
@@ -221,7 +219,6 @@ def exit_azimuth(p: int, h: Offset, theta: Angle, eta: Scalar) -> PerSample:
     pointing away from the fiber), in the frame of ``docs/conventions.md``. Arguments as
     :func:`attenuation`.
     """
-    if not isinstance(p, int) or p < 0:
-        raise ValueError(f"p must be a Python int >= 0, got {p!r}")
+    int_option("p", p, 0)
     h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
     return exit_azimuth_kernel(p, h, jnp.sin(theta), jnp.cos(theta), eta)

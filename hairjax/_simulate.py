@@ -48,6 +48,7 @@ from ._longitudinal import longitudinal_variance
 from ._params import HairParams, validate_params
 from ._quadrature import disc_rule, offset_directions
 from ._tuning import SIMULATE_NODE_EVALUATIONS
+from ._validate import choice_option, int_option
 from .io import ANGLE_COLUMNS, Measurements, direction
 
 SOURCES = ("model", "reference")
@@ -82,9 +83,8 @@ def scan_geometry(
     Returns a dict of (N,) arrays ``theta_i, phi_i, theta_o, phi_o`` and ``scan`` (an integer
     label per scan) and ``kind`` (0 azimuthal, 1 incidence plane).
     """
-    for name, n in (("n_phi", n_phi), ("n_theta", n_theta)):
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"{name} must be a Python int >= 1, got {n!r}")
+    int_option("n_phi", n_phi, 1)
+    int_option("n_theta", n_theta, 1)
     if not 0 < theta_o_max_deg < 90:
         raise ValueError(f"theta_o_max_deg must be in (0, 90), got {theta_o_max_deg!r}")
     _check_nonneg(exclude_deg, "exclude_deg")
@@ -192,8 +192,7 @@ def tracer_values(
     """
     from . import reference
 
-    if not isinstance(rays, int) or rays < 1000:
-        raise ValueError(f"rays must be a Python int >= 1000, got {rays!r}")
+    int_option("rays", rays, 1000)
     params = validate_params(params)
     eta = float(params.eta)
     sigma_a = np.asarray(params.sigma_a, dtype=float).reshape(-1)
@@ -358,8 +357,7 @@ def simulate(
     Monte Carlo error in quadrature).
     """
     params = HairParams() if params is None else params
-    if source not in SOURCES:
-        raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+    choice_option("source", source, SOURCES)
     geometry = scan_geometry() if geometry is None else geometry
     if channels is None and params.num_channels == 3:
         channels = ("r", "g", "b")

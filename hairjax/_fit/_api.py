@@ -17,7 +17,7 @@ from .._longitudinal import LONGITUDINAL
 from .._params import FIELDS, HairParams, value_problems
 from .._validate import choice_option, int_option
 from ._core import FitSettings, fit_core_batch, fit_core_jit
-from ._layout import FitProblem, _layout, fit_problem, stack_problems
+from ._layout import FitProblem, fit_problem, row_layout, stack_problems
 from ._parameters import MELANIN, MELANIN_PARAMETERS, PARAMETERS, parameter_vector
 from ._result import FitResult, result_from_core
 from ._solve import LOSSES, SOLVERS, ModelOptions, full_z, linear_scale, residual, solve
@@ -201,7 +201,7 @@ def fit_batch(datasets, init=None, *, devices=None, **kwargs):
         raise TypeError(f"fit_batch got unexpected options {sorted(unknown)}")
     first = fit_problem(datasets[0], aperture_deg=aperture_deg)
     row_length = first.value.shape[1]
-    layouts = [_layout(np.asarray(d.theta_o, dtype=float), row_length=row_length)[0].shape[0] for d in datasets]
+    layouts = [row_layout(np.asarray(d.theta_o, dtype=float), row_length=row_length)[0].shape[0] for d in datasets]
     rows = max(layouts)
     problems = [fit_problem(d, aperture_deg=aperture_deg, row_length=row_length, rows=rows) for d in datasets]
     for k, p in enumerate(problems):

@@ -83,7 +83,7 @@ def _choose_row_length(counts):
     return best[1]
 
 
-def _layout(theta_o, *, row_length=None, rows=None):
+def row_layout(theta_o, *, row_length=None, rows=None):
     """Rows of samples with equal theta_o: (sample index (R, M), mask (R, M))."""
     uniq, inv = np.unique(theta_o, return_inverse=True)
     counts = np.bincount(inv, minlength=uniq.size)
@@ -165,7 +165,7 @@ def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=N
     if problems:
         raise ValueError("; ".join(problems))
     dtype = jnp.result_type(data.value, 1.0)
-    index, mask = _layout(to, row_length=row_length, rows=rows)
+    index, mask = row_layout(to, row_length=row_length, rows=rows)
     wi, wo = np.asarray(data.wi, dtype=float), np.asarray(data.wo, dtype=float)
     geometry = _geometry(index, wo, wi, dtype)
     stencil = None
