@@ -1,9 +1,8 @@
 """Fitted parameters as renderer input: pbrt-v4, Mitsuba 3 and Blender (Cycles, Chiang).
 
 All three renderers implement the model hairjax fits (Chiang et al. 2016 with d'Eon's
-longitudinal lobes), with the same roughness maps and the same scale-tilt convention as
-hairjax (theta_o rotated by -2 alpha, +alpha, +4 alpha; PHYSICS.md section 4), so the numbers
-carry over as they are, with these conversions:
+longitudinal lobes) with the same roughness maps, so the numbers carry over with these
+conversions (docs/rendering.md has the table with the render checks behind it):
 
 ==================  =================  ====================  =============================
 hairjax             pbrt-v4 ``hair``   Mitsuba 3 ``hair``    Blender Principled Hair (Chiang)
@@ -12,8 +11,8 @@ eta                 "float eta"        int_ior (ext_ior 1)   IOR
 sigma_a (1/radius)  "rgb sigma_a"      sigma_a (rgb)         Absorption Coefficient
 beta_m              "float beta_m"     longitudinal_rough.   Roughness
 beta_n              "float beta_n"     azimuthal_roughness   Radial Roughness
-alpha (radians)     "float alpha" deg  scale_tilt (degrees)  Offset (radians in Python,
-                                                             degrees in the UI)
+alpha (radians)     "float alpha" deg  scale_tilt (degrees)  Offset = -alpha (radians in
+                                                             Python, degrees in the UI)
 ==================  =================  ====================  =============================
 
 Units of sigma_a: hairjax, pbrt, Mitsuba and Blender all take the absorption coefficient per
@@ -22,9 +21,18 @@ scene's length unit and of the curve width. A coefficient per unit length (e.g. 
 a spectrophotometer) converts with :func:`sigma_a_per_radius` (times the radius in that
 unit); :func:`sigma_a_per_length` goes back.
 
+Scale tilt: hairjax, pbrt-v4 and Mitsuba 3 rotate the inclination of the direction the
+model treats as incident (the camera side), theta_o, by -2 alpha, +alpha, +4 alpha for R,
+TT, TRT (docs/models.md, longitudinal lobes). Cycles 4.5 does the same rotation with its
+own tilt, but ``bsdf_hair_chiang_setup`` first negates the node's ``Offset``
+(``bsdf->alpha = -bsdf->alpha``), so ``Offset = -alpha``. Cycles' Chiang model is then
+hairjax's with pbrt's I0 approximation (``longitudinal="pbrt"``): docs/rendering.md has the
+source lines and the renders that confirm it.
+
 Mitsuba's default ``ext_ior`` is 1.000277 (air); the fit's eta is relative to the medium
 around the fiber, so ``ext_ior`` is set to 1 and ``int_ior`` to eta. Blender's ``Coat`` and
-randomisation inputs are set to 0, which is the model fitted.
+``Random Roughness`` inputs are set to 0, which is the model fitted; Blender 4.5 has no
+``Random Color`` input in the absorption parametrisation (it belongs to the melanin one).
 """
 
 from __future__ import annotations
@@ -158,10 +166,12 @@ def _blender_melanin(sigma_a):
 def to_blender(source):
     """Blender Principled Hair BSDF (Chiang) settings: node properties, inputs and a Python snippet.
 
-    Returns a dict with ``model``, ``parametrization``, ``inputs`` (socket name -> value;
-    ``Offset`` in radians, as Blender's Python API takes angles), ``offset_deg``, an
-    approximate ``melanin`` alternative (Blender's own pigment constants, with its relative
-    error in sigma_a), and ``python``: lines to paste into Blender's console.
+    Returns a dict with ``model``, ``parametrization``, ``inputs`` (socket name -> value, the
+    sockets the node shows in the Chiang model with the absorption parametrisation;
+    ``Offset`` = -alpha in radians, as Blender's Python API takes angles: module doc),
+    ``offset_deg`` (what Blender's UI shows), an approximate ``melanin`` alternative
+    (Blender's own pigment constants, with its relative error in sigma_a), and ``python``:
+    lines to paste into Blender's Python console, which leave the material in ``mat``.
     """
     eta, sigma_a, beta_m, beta_n, alpha_deg, _ = _values(source)
     if len(sigma_a) != 3:
@@ -171,9 +181,8 @@ def to_blender(source):
         "IOR": float(eta),
         "Roughness": float(beta_m),
         "Radial Roughness": float(beta_n),
-        "Offset": math.radians(alpha_deg),
+        "Offset": -math.radians(alpha_deg),
         "Coat": 0.0,
-        "Random Color": 0.0,
         "Random Roughness": 0.0,
     }
     py = [
@@ -193,7 +202,7 @@ def to_blender(source):
         "model": "CHIANG",
         "parametrization": "ABSORPTION",
         "inputs": inputs,
-        "offset_deg": float(alpha_deg),
+        "offset_deg": -float(alpha_deg),
         "melanin": _blender_melanin(sigma_a),
         "python": "\n".join(py),
     }

@@ -60,15 +60,16 @@ def test_mitsuba_dict_loads_in_mitsuba():
 
 
 def test_blender_inputs_and_snippet():
-    """Chiang model, absorption parametrisation; Offset in radians; Coat and randomness off."""
+    """Chiang model, absorption parametrisation; Offset = -alpha in radians (Cycles 4.5 negates its
+    Offset: hairjax.export's module doc); Coat and randomness off; no Random Color socket."""
     b = export.to_blender(RESULT)
     assert b["model"] == "CHIANG" and b["parametrization"] == "ABSORPTION"
     i = b["inputs"]
     assert i["Absorption Coefficient"] == [0.5, 0.9, 1.7] and i["IOR"] == 1.56
     assert i["Roughness"] == 0.24 and i["Radial Roughness"] == 0.31
-    assert i["Offset"] == pytest.approx(math.radians(2.5)) and b["offset_deg"] == 2.5
-    assert i["Coat"] == 0.0 and i["Random Roughness"] == 0.0
-    assert 'node.inputs["Offset"].default_value = 0.043633231' in b["python"]
+    assert i["Offset"] == pytest.approx(-math.radians(2.5)) and b["offset_deg"] == -2.5
+    assert i["Coat"] == 0.0 and i["Random Roughness"] == 0.0 and "Random Color" not in i
+    assert 'node.inputs["Offset"].default_value = -0.043633231' in b["python"]
     compile(b["python"], "<blender>", "exec")  # valid Python
 
 
