@@ -376,8 +376,13 @@ def _child(spec_path, out_path):
     images, offsets = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for spec in specs:
-            render = _render_mitsuba if spec["renderer"] == "mitsuba" else _render_cycles
-            image, s = render(spec, tmp)
+            if spec.get("setup") == "swatch":  # experiments/render_swatch.py's scenes
+                import render_swatch
+
+                image, s = render_swatch.render_scene(spec, tmp), np.zeros(0)
+            else:
+                render = _render_mitsuba if spec["renderer"] == "mitsuba" else _render_cycles
+                image, s = render(spec, tmp)
             images.append(image)
             offsets.append(s)
     with open(out_path, "wb") as f:
@@ -438,7 +443,7 @@ def _run_child(specs, *, timeout, env):
     with open(spec_path, "w") as f:
         json.dump(specs, f)
     env = dict(os.environ, **(env or {}))
-    env["PYTHONPATH"] = os.pathsep.join([REPO, os.environ.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join([REPO, HERE, os.environ.get("PYTHONPATH", "")])
     try:
         run = subprocess.run(
             [exe, os.path.abspath(__file__), "--child", spec_path, out_path],

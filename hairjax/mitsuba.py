@@ -44,7 +44,6 @@ import numpy as np
 from . import compat
 from ._bcsdf import bcsdf
 from ._color import sigma_a_from_melanin
-from ._compile import compiler_options
 from ._params import HairParams
 from ._sampling import pdf as _pdf
 from ._sampling import sample as _sample
@@ -169,7 +168,8 @@ def _kernels(bessel, melanin):
         return l_[:, 1], l_[:, 0], l_[:, 2], density, weight[:, 0], weight[:, 1], weight[:, 2]
 
     def flagged(fn):
-        @functools.partial(jax.jit, compiler_options=compiler_options())
+        # No compiler_options: drjit.wrap's reverse mode calls this inside a jit of its own.
+        @jax.jit
         def run(*args):
             out, failed = deferred(fn)(*args)
             return (*out, failed.astype(jnp.float32)[None])

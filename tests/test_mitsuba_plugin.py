@@ -157,3 +157,31 @@ def test_plugin_renders_like_native_hair_and_as_the_model_says():
         assert c["near"]["ok"] and c["far"]["ok"], (c["params"], c["view"])
         assert e["near_exact"]["ok"] and e["far_exact"]["ok"], (e["params"], e["view"])
         assert not e["near"]["ok"] and e["near"]["max_abs_z"] > 5, (e["params"], e["view"])
+
+
+def test_gradients_flow_through_the_plugin(mi):
+    """Mitsuba's reverse-mode AD reaches hairjax's parameters through drjit.wrap: d sum(eval) /
+    d eumelanin equals the central finite difference of the plugin's own eval (float32, step 0.01)."""
+    import drjit as dr
+
+    wi, wo = _directions(256, seed=3)
+    melanin = {k: v for k, v in _exported(bessel="exact").items() if k != "sigma_a"}
+    bsdf = mi.load_dict(dict(melanin, eumelanin=1.3, pheomelanin=0.2))
+    params = mi.traverse(bsdf)
+    eumelanin = params["eumelanin"]
+    dr.enable_grad(eumelanin)
+    params["eumelanin"] = eumelanin
+    params.update()
+    si = dr.zeros(mi.SurfaceInteraction3f, wi.shape[1])
+    si.wi = mi.Vector3f(*wi)
+    value = bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*wo))
+    dr.backward(dr.sum(value.x + value.y + value.z))
+    grad = float(np.asarray(dr.grad(params["eumelanin"])).ravel()[0])
+
+    def total(eu):
+        v, _ = _eval(mi, mi.load_dict(dict(melanin, eumelanin=eu, pheomelanin=0.2)), wi, wo)
+        return v.sum()
+
+    step = 0.01
+    finite = (total(1.3 + step) - total(1.3 - step)) / (2 * step)
+    assert grad < 0 and grad == pytest.approx(finite, rel=1e-2)

@@ -18,7 +18,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from peers import MITSUBA_SKIP_REASON, mitsuba_variants
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
