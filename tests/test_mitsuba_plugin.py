@@ -23,6 +23,8 @@ import render_check as rc  # noqa: E402
 import hairjax  # noqa: E402
 from hairjax import export  # noqa: E402
 
+# One wavefront length for every test (the plugin compiles one JAX program per length bucket).
+LANES = 4096
 PARAMS = {"eta": 1.55, "sigma_a": [0.5, 0.9, 1.7], "beta_m": 0.25, "beta_n": 0.3, "alpha_deg": 2.5}
 
 
@@ -63,7 +65,7 @@ def _exported(**bsdf):
 
 def test_compat_eval_matches_native_hair(mi):
     """bessel="mitsuba": eval agrees with Mitsuba's own hair BSDF to float32 rounding."""
-    wi, wo = _directions(4096)
+    wi, wo = _directions(LANES)
     native, _ = _eval(mi, mi.load_dict(export.to_mitsuba({"params": dict(PARAMS, scale=1.0)})), wi, wo)
     plugin, _ = _eval(mi, mi.load_dict(_exported(bessel="mitsuba")), wi, wo)
     keep = native > 1e-4 * native.max()
@@ -74,7 +76,7 @@ def test_compat_eval_matches_native_hair(mi):
 def test_exact_eval_and_pdf_are_hairjax(mi):
     """bessel="exact": eval and pdf are hairjax.bcsdf / hairjax.pdf (float64) with the camera
     direction si.wi as wo, Mitsuba's wo as wi, x <-> y swapped, h = -wi.x / |wi.xz|."""
-    wi, wo = _directions(2048, seed=1)
+    wi, wo = _directions(LANES, seed=1)
     value, density = _eval(mi, mi.load_dict(_exported(bessel="exact")), wi, wo)
     params = hairjax.HairParams.from_degrees(
         **{k: tuple(v) if k == "sigma_a" else v for k, v in PARAMS.items()}
@@ -96,7 +98,7 @@ def test_sampling_is_hairjax_importance_sampling(mi):
     direction, its weight eval / pdf, and at sigma_a = 0 the weights average to 1 (white furnace)."""
     import drjit as dr
 
-    n = 1 << 15
+    n = LANES
     rng = np.random.default_rng(2)
     wi, _ = _directions(n, seed=2)
     bsdf = mi.load_dict(dict(_exported(bessel="exact"), sigma_a={"type": "rgb", "value": [0.0, 0.0, 0.0]}))
@@ -133,13 +135,14 @@ def test_plugin_renders_like_native_hair_and_as_the_model_says():
     with hairjax's exact prediction and misses the Mitsuba-I0 one by the I0 difference."""
     configs = [("brown", "front"), ("blond", "back")]
     plugin = {"bsdf_type": "hairjax", "import": "hairjax.mitsuba"}
+    # Near (40 x 24 pixels x 64 samples) and far (5 x 48 x 256) wavefronts have the same length.
     compat = rc.check(
         "mitsuba",
         configs,
         spp=64,
         rows=24,
         far_spp=256,
-        far_rows=64,
+        far_rows=48,
         rel_limit=0.03,
         extra=dict(plugin, bsdf_extra={"bessel": "mitsuba"}),
     )
@@ -149,7 +152,7 @@ def test_plugin_renders_like_native_hair_and_as_the_model_says():
         spp=64,
         rows=24,
         far_spp=256,
-        far_rows=64,
+        far_rows=48,
         rel_limit=0.03,
         extra=dict(plugin, bsdf_extra={"bessel": "exact"}),
     )
@@ -159,12 +162,13 @@ def test_plugin_renders_like_native_hair_and_as_the_model_says():
         assert not e["near"]["ok"] and e["near"]["max_abs_z"] > 5, (e["params"], e["view"])
 
 
+@pytest.mark.slow
 def test_gradients_flow_through_the_plugin(mi):
     """Mitsuba's reverse-mode AD reaches hairjax's parameters through drjit.wrap: d sum(eval) /
     d eumelanin equals the central finite difference of the plugin's own eval (float32, step 0.01)."""
     import drjit as dr
 
-    wi, wo = _directions(256, seed=3)
+    wi, wo = _directions(LANES, seed=3)
     melanin = {k: v for k, v in _exported(bessel="exact").items() if k != "sigma_a"}
     bsdf = mi.load_dict(dict(melanin, eumelanin=1.3, pheomelanin=0.2))
     params = mi.traverse(bsdf)
