@@ -99,6 +99,21 @@ def _swatch_scene(mi, bsdf, *, width, height, spp, integrator, emitter, curves=1
     )
 
 
+def _hair(sigma_a, beta_m, beta_n, alpha_deg):
+    """Mitsuba hair's parameters (ext_ior 1: eta relative to the medium)."""
+    return {
+        "int_ior": 1.55,
+        "ext_ior": 1.0,
+        "sigma_a": {"type": "rgb", "value": list(sigma_a)},
+        "longitudinal_roughness": beta_m,
+        "azimuthal_roughness": beta_n,
+        "scale_tilt": alpha_deg,
+    }
+
+
+SPEED_FIBER = _hair((0.55, 0.9, 1.8), 0.25, 0.3, 2.5)  # the demo's brown hair
+
+
 def furnace():
     """sigma_a = 0 under a uniform environment of radiance 1: each fiber pixel is int S dw = 1."""
     import mitsuba as mi
@@ -106,14 +121,7 @@ def furnace():
     mi.set_variant("llvm_ad_rgb")
     import hairjax.mitsuba  # noqa: F401
 
-    base = {
-        "int_ior": 1.55,
-        "ext_ior": 1.0,
-        "sigma_a": {"type": "rgb", "value": [0.0, 0.0, 0.0]},
-        "longitudinal_roughness": 0.3,
-        "azimuthal_roughness": 0.3,
-        "scale_tilt": 2.0,
-    }
+    base = _hair((0.0, 0.0, 0.0), 0.3, 0.3, 2.0)
     out = {}
     for name, bsdf in (
         ("native hair", dict(base, type="hair")),
@@ -209,14 +217,7 @@ def speed(rounds=5):
     mi.set_variant("llvm_ad_rgb")
     import hairjax.mitsuba  # noqa: F401
 
-    base = {
-        "int_ior": 1.55,
-        "ext_ior": 1.0,
-        "sigma_a": {"type": "rgb", "value": [0.55, 0.9, 1.8]},
-        "longitudinal_roughness": 0.25,
-        "azimuthal_roughness": 0.3,
-        "scale_tilt": 2.5,
-    }
+    base = SPEED_FIBER
     env = {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}}
     width, height, spp = 128, 96, 16
     symbolic_times = _native_symbolic(rounds)
@@ -299,15 +300,7 @@ print(json.dumps(times))
 def _native_symbolic(rounds):
     import subprocess
 
-    bsdf = {
-        "type": "hair",
-        "int_ior": 1.55,
-        "ext_ior": 1.0,
-        "longitudinal_roughness": 0.25,
-        "azimuthal_roughness": 0.3,
-        "scale_tilt": 2.5,
-    }
-    bsdf["sigma_a"] = {"type": "rgb", "value": [0.55, 0.9, 1.8]}
+    bsdf = dict(SPEED_FIBER, type="hair")
     code = _SYMBOLIC.format(here=HERE, bsdf=bsdf, rounds=rounds)
     run = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=1800, check=True

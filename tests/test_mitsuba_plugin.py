@@ -136,25 +136,18 @@ def test_plugin_renders_like_native_hair_and_as_the_model_says():
     configs = [("brown", "front"), ("blond", "back")]
     plugin = {"bsdf_type": "hairjax", "import": "hairjax.mitsuba"}
     # Near (40 x 24 pixels x 64 samples) and far (5 x 48 x 256) wavefronts have the same length.
-    compat = rc.check(
-        "mitsuba",
-        configs,
-        spp=64,
-        rows=24,
-        far_spp=256,
-        far_rows=48,
-        rel_limit=0.03,
-        extra=dict(plugin, bsdf_extra={"bessel": "mitsuba"}),
-    )
-    exact = rc.check(
-        "mitsuba",
-        configs,
-        spp=64,
-        rows=24,
-        far_spp=256,
-        far_rows=48,
-        rel_limit=0.03,
-        extra=dict(plugin, bsdf_extra={"bessel": "exact"}),
+    compat, exact = (
+        rc.check(
+            "mitsuba",
+            configs,
+            spp=64,
+            rows=24,
+            far_spp=256,
+            far_rows=48,
+            rel_limit=0.03,
+            extra=dict(plugin, bsdf_extra={"bessel": bessel}),
+        )
+        for bessel in ("mitsuba", "exact")
     )
     for c, e in zip(compat, exact):
         assert c["near"]["ok"] and c["far"]["ok"], (c["params"], c["view"])
