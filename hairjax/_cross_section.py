@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._ellipse import Vec, half_width
+from ._safe import safe_atan2
 from ._validate import FINITE, POSITIVE, check, range_problem, range_rule
 
 # The number of orientations the random orientation averages over (trapezoidal rule on the
@@ -51,7 +52,9 @@ class Ellipse(eqx.Module):
         circle's area for aspect b / a = k.
       rotation: radians, turning the ellipse from y toward z; ``None`` for a random
         orientation: every result is then the average over the rotation weighted by the
-        intercepted width (``orientations`` nodes of the trapezoidal rule over its period pi).
+        intercepted width (``orientations`` nodes of the trapezoidal rule over its period pi,
+        placed relative to the incident direction, so that the average depends on the
+        relative azimuths alone).
       orientations: static, the number of those nodes.
 
     a, b and rotation are arrays (leading axes broadcast like the fields of
@@ -137,7 +140,8 @@ def _rebuild(e: Ellipse, **fields):
 
 
 def orientation_nodes(e: Ellipse, dtype):
-    """Rotations of the trapezoidal rule over [0, pi) (midpoints), as an array."""
+    """psi_k, the incident azimuths in the ellipse's axes of the trapezoidal rule over [0, pi)
+    (midpoints), as an array."""
     k = e.orientations
     return jnp.asarray(np.pi * (np.arange(k) + 0.5) / k, dtype)
 
@@ -151,17 +155,21 @@ def local_direction(cos_phi, sin_phi, rotation) -> Vec:
 def orientations(e: Ellipse, cos_phi, sin_phi):
     """The random orientation's nodes: (w, section, weight) with a leading axis of orientations.
 
-    ``w``: the incident direction in the axes of each turned ellipse; ``section``: the ellipse
-    at each node (the semi-axes with a leading axis of one); ``weight``: the normalised
-    half-widths of the shadow (the intercepted widths), summing to 1 over the leading axis.
-    ``cos_phi`` and ``sin_phi`` have the full sample shape.
+    The nodes are placed relative to the incident direction: at node k the incident azimuth in
+    the ellipse's axes is psi_k (:func:`orientation_nodes`), i.e. the ellipse is turned by
+    phi - psi_k. The average is then a function of the relative azimuths alone, exactly, as the
+    random orientation is, whatever frame the directions are given in. ``w``: the incident
+    direction in the axes of each turned ellipse, (cos psi_k, sin psi_k); ``section``: the
+    ellipse at each node (the semi-axes with a leading axis of one, the rotations phi - psi_k);
+    ``weight``: the normalised half-widths of the shadow (the intercepted widths), summing to 1
+    over the leading axis. ``cos_phi`` and ``sin_phi`` have the full sample shape.
     """
     cos_phi, sin_phi = jnp.asarray(cos_phi), jnp.asarray(sin_phi)
     dtype = jnp.result_type(cos_phi, e.a, e.b)
-    lead = max(cos_phi.ndim, jnp.ndim(e.a), jnp.ndim(e.b))
-    rot = orientation_nodes(e, dtype).reshape((-1,) + (1,) * lead)
-    w = local_direction(cos_phi, sin_phi, rot)
-    inner = _rebuild(e, a=e.a[None], b=e.b[None], rotation=rot)
+    shape = jnp.broadcast_shapes(cos_phi.shape, jnp.shape(e.a), jnp.shape(e.b))
+    psi = orientation_nodes(e, dtype).reshape((-1,) + (1,) * len(shape))
+    w = Vec(jnp.broadcast_to(jnp.cos(psi), psi.shape[:1] + shape), jnp.broadcast_to(jnp.sin(psi), psi.shape[:1] + shape))
+    inner = _rebuild(e, a=e.a[None], b=e.b[None], rotation=safe_atan2(sin_phi, cos_phi) - psi)
     weight = half_width(inner.a, inner.b, w)
     return w, inner, weight / jnp.sum(weight, axis=0, keepdims=True)
 

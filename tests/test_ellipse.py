@@ -236,23 +236,27 @@ def test_ellipse_gradients_match_finite_differences():
 
 @pytest.mark.slow
 def test_random_orientation_is_the_width_weighted_average():
-    """rotation=None averages over rotations in [0, pi) weighted by the shadow's half-width
-    H = sqrt(a^2 sin^2 psi + b^2 cos^2 psi), psi the incident azimuth in the ellipse's axes.
+    """rotation=None averages over rotations weighted by the shadow's half-width
+    H = sqrt(a^2 sin^2 psi + b^2 cos^2 psi), psi the incident azimuth in the ellipse's axes, at
+    psi_k = pi (k + 1/2) / K (the nodes placed relative to the incident direction), and so it
+    does not depend on the frame the directions are given in.
 
     Expected values: the same average formed here from fixed-rotation evaluations at the
-    rule's midpoint nodes.
+    rotations phi - psi_k.
     """
     _, _, _, theta, phi, h, eta, sigma_a = _random_cases()
     ones = np.ones(N)
     random = hairjax.Ellipse(ones, 0.7 * ones, None)
     k = random.orientations
-    nodes = np.pi * (np.arange(k) + 0.5) / k
-    psi = phi[None] - nodes[:, None]
+    psi = np.pi * (np.arange(k) + 0.5) / k
     width = np.sqrt(np.sin(psi) ** 2 + 0.49 * np.cos(psi) ** 2)
-    each = np.stack([_lobes(h, theta, eta, sigma_a, hairjax.Ellipse(ones, 0.7 * ones, r * ones), phi)[0]
-                     for r in nodes])
-    want = np.sum(width[:, None, :, None] * each, axis=0) / width.sum(0)[None, :, None]
-    np.testing.assert_allclose(_lobes(h, theta, eta, sigma_a, random, phi)[0], want, rtol=1e-12, atol=1e-15)
+    each = np.stack([_lobes(h, theta, eta, sigma_a, hairjax.Ellipse(ones, 0.7 * ones, phi - q), phi)[0] for q in psi])
+    want = np.einsum("k,kpnc->pnc", width, each) / width.sum()
+    got = np.asarray(_lobes(h, theta, eta, sigma_a, random, phi)[0])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    # The same rays from another azimuth of wo (a turned frame): the same values.
+    np.testing.assert_allclose(np.asarray(_lobes(h, theta, eta, sigma_a, random, phi + 1.1)[0]), got, rtol=1e-12,
+                               atol=1e-15)
 
 
 def test_cross_section_errors():
