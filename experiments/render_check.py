@@ -487,20 +487,29 @@ def blender_node(export, *, timeout=300):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _section(aspect):
+    """hairjax's cross-section for a render: the circle (None), or an elliptical fiber of random
+    orientation with the curve radius as its semi-major axis (the plugin's ``aspect``)."""
+    import hairjax
+
+    return hairjax.Circle() if aspect is None else hairjax.Ellipse(1.0, aspect, None)
+
+
 @functools.lru_cache(maxsize=None)
-def model_function(renderer, *, bessel):
+def model_function(renderer, *, bessel, aspect=None):
     """f(params, wo, wi, h) -> (..., 3): the hairjax model to compare a renderer with.
 
     bessel "compat": hairjax with the renderer's own I0 approximation (Mitsuba 3's 11-term
     series, ``longitudinal="mitsuba"``; Cycles' is pbrt's 10-term one, ``"pbrt"``);
-    "exact": hairjax's own model (``longitudinal="exact"``).
+    "exact": hairjax's own model (``longitudinal="exact"``). ``aspect``: :func:`_section`.
     """
     import jax
 
     import hairjax
 
     longitudinal = "exact" if bessel == "exact" else {"mitsuba": "mitsuba", "cycles": "pbrt"}[renderer]
-    return jax.jit(lambda p, wo, wi, h: hairjax.bcsdf(p, wo, wi, h, longitudinal=longitudinal))
+    section = _section(aspect)
+    return jax.jit(lambda p, wo, wi, h: hairjax.bcsdf(p, wo, wi, h, longitudinal=longitudinal, cross_section=section))
 
 
 def hair_params(params):
@@ -617,15 +626,18 @@ def compare_far(image, expected, *, rel_limit=REL_LIMIT):
 
 
 @functools.lru_cache(maxsize=None)
-def far_model_function(renderer, *, bessel):
-    """f(params, wo, wi) -> (3,): ``hairjax.bcsdf_far``, the longitudinal lobe of :func:`model_function`."""
+def far_model_function(renderer, *, bessel, aspect=None):
+    """f(params, wo, wi) -> (3,): ``hairjax.bcsdf_far``, the longitudinal lobe and section of
+    :func:`model_function`."""
     import jax
 
     import hairjax
 
     longitudinal = "exact" if bessel == "exact" else {"mitsuba": "mitsuba", "cycles": "pbrt"}[renderer]
+    section = _section(aspect)
     return jax.jit(
-        lambda p, wo, wi: hairjax.bcsdf_far(p, wo, wi, longitudinal=longitudinal, azimuthal="reference")
+        lambda p, wo, wi: hairjax.bcsdf_far(p, wo, wi, longitudinal=longitudinal, azimuthal="reference",
+                                            cross_section=section)
     )
 
 
@@ -652,6 +664,7 @@ def check(
     rel_limit=REL_LIMIT,
     also=(),
     exact=True,
+    aspect=None,
 ):
     """Render every (parameter set, view) near and far, and compare with hairjax.
 
@@ -661,7 +674,9 @@ def check(
     ``rel_limit``: the relative bound on width-integrated and far-field values (a run with
     few samples cannot resolve 1 %); ``also``: more specs rendered by the same child process,
     whose (image, offsets) are returned after the records: ``(records, also_images)``;
-    ``exact``: also compare with hairjax's exact lobe.
+    ``exact``: also compare with hairjax's exact lobe; ``aspect``: the prediction is of an
+    elliptical fiber of random orientation with that minor / major ratio (:func:`_section`),
+    what the hairjax plugin renders with ``cross_section="random"``.
     """
     specs = []
     for pset, view in configs:
@@ -673,8 +688,8 @@ def check(
             specs.append(spec)
     images = render(specs + list(also))
     models = ("compat", "exact") if exact else ("compat",)
-    near = {b: model_function(renderer, bessel=b) for b in models}
-    far = {b: far_model_function(renderer, bessel=b) for b in models}
+    near = {b: model_function(renderer, bessel=b, aspect=aspect) for b in models}
+    far = {b: far_model_function(renderer, bessel=b, aspect=aspect) for b in models}
     records = []
     for k, (pset, view) in enumerate(configs):
         (near_image, offsets), (far_image, _) = images[2 * k], images[2 * k + 1]

@@ -10,8 +10,12 @@ Usage (docs/rendering.md, section 4)::
 The plugin takes Mitsuba ``hair``'s parameters (``int_ior``, ``ext_ior``, ``sigma_a`` or
 ``eumelanin`` / ``pheomelanin``, ``longitudinal_roughness``, ``azimuthal_roughness``,
 ``scale_tilt`` in degrees) and hairjax's options: ``bessel`` ("exact", the default, or
-"mitsuba" / "pbrt" for the renderers' I0 approximations) and ``cross_section`` ("circle"; the
-hook for elliptical fibers, :data:`CROSS_SECTIONS`). ``eval``, ``pdf``, ``eval_pdf`` and
+"mitsuba" / "pbrt" for the renderers' I0 approximations), ``cross_section`` ("circle", the
+default, or "random": an elliptical fiber of random orientation, :class:`hairjax.Ellipse` with
+``rotation=None``) and ``aspect`` (its minor / major axis ratio in (0, 1], default 0.85; the curve
+radius is the semi-major axis, Cycles' convention, so sigma_a stays per curve radius). A fixed
+orientation is not offered: Mitsuba's shading frame turns with the hit point around the curve,
+so it gives the BSDF no direction fixed in the fiber to orient an ellipse by. ``eval``, ``pdf``, ``eval_pdf`` and
 ``sample`` evaluate :func:`hairjax.bcsdf`, :func:`hairjax.pdf` and :func:`hairjax.sample` on
 Mitsuba's wavefronts through ``drjit.wrap`` (Dr.Jit arrays to JAX and back; derivatives flow
 both ways in the ``*_ad_*`` variants). Sampling is hairjax's importance sampling: its four
@@ -44,13 +48,20 @@ import numpy as np
 from . import compat
 from ._bcsdf import bcsdf
 from ._color import sigma_a_from_melanin
+from ._cross_section import Circle, Ellipse
 from ._params import HairParams
 from ._sampling import pdf as _pdf
 from ._sampling import sample as _sample
 from ._validate import deferred
 
+if mi.variant() is None:
+    raise ImportError(
+        "hairjax.mitsuba needs a Mitsuba variant: call mitsuba.set_variant('llvm_ad_rgb') (or another *_rgb "
+        "variant) before importing it"
+    )
+
 BESSEL = ("exact", "mitsuba", "pbrt")
-CROSS_SECTIONS = ("circle",)  # elliptical fibers: not yet in hairjax's kernels
+CROSS_SECTIONS = ("circle", "random")
 FLAGS = (
     mi.BSDFFlags.GlossyReflection
     | mi.BSDFFlags.GlossyTransmission
@@ -138,8 +149,13 @@ def _cut(x, n):
     return dr.gather(mi.Float, x, dr.arange(mi.UInt32, n))
 
 
+def _section(random, aspect):
+    """The cross-section of the wrapped functions: the circle, or Ellipse(1, aspect, None)."""
+    return Ellipse(1.0, aspect[0], None) if random else Circle()
+
+
 @functools.lru_cache(maxsize=None)
-def _kernels(bessel, melanin):
+def _kernels(bessel, melanin, random):
     """The wrapped JAX functions for one I0 choice and pigment parametrisation: eval + pdf, sample.
 
     Each returns, last, a width-1 flag that is 1 where hairjax's checks failed (the checks are
@@ -148,22 +164,23 @@ def _kernels(bessel, melanin):
     can fail).
     """
 
-    def eval_pdf(wi, wo, eta, sigma_a, beta_m, beta_n, alpha_deg):
+    def eval_pdf(wi, wo, eta, sigma_a, beta_m, beta_n, alpha_deg, aspect):
         params = _params(melanin, eta, sigma_a, beta_m, beta_n, alpha_deg)
+        section = _section(random, aspect)
         v, l_ = _to_hairjax(*wi), _to_hairjax(*wo)
         h = _offset(v)
-        value = bcsdf(params, v, l_, h, longitudinal=bessel)
-        density = _pdf(params, v, l_, h)
+        value = bcsdf(params, v, l_, h, longitudinal=bessel, cross_section=section)
+        density = _pdf(params, v, l_, h, cross_section=section)
         return value[:, 0], value[:, 1], value[:, 2], density
 
-    def sample(wi, sample1, sample2, eta, sigma_a, beta_m, beta_n, alpha_deg):
+    def sample(wi, sample1, sample2, eta, sigma_a, beta_m, beta_n, alpha_deg, aspect):
         params = _params(melanin, eta, sigma_a, beta_m, beta_n, alpha_deg)
         v = _to_hairjax(*wi)
         h = _offset(v)
         u_lobe, u_azimuth = compat.demux_float(sample1)
         u = jnp.stack([u_lobe, sample2[0], sample2[1], u_azimuth], -1)
         u = jnp.clip(u, 0.0, 1.0 - jnp.finfo(u.dtype).epsneg)
-        l_, density, weight = _sample(params, v, h, u, longitudinal=bessel)
+        l_, density, weight = _sample(params, v, h, u, longitudinal=bessel, cross_section=_section(random, aspect))
         # Back to Mitsuba's frame: swap x and y again.
         return l_[:, 1], l_[:, 0], l_[:, 2], density, weight[:, 0], weight[:, 1], weight[:, 2]
 
@@ -197,10 +214,11 @@ class HairjaxBSDF(mi.BSDF):
             raise ValueError(f"hairjax BSDF: bessel must be one of {BESSEL}, got {self.bessel!r}")
         self.cross_section = props.get("cross_section", "circle")
         if self.cross_section not in CROSS_SECTIONS:
-            raise ValueError(
-                f"hairjax BSDF: cross_section must be one of {CROSS_SECTIONS}, got "
-                f"{self.cross_section!r} (elliptical fibers are not in hairjax's kernels yet)"
-            )
+            raise ValueError(f"hairjax BSDF: cross_section must be one of {CROSS_SECTIONS}, got {self.cross_section!r}")
+        aspect = float(props.get("aspect", 0.85))
+        if not (math.isfinite(aspect) and 0.0 < aspect <= 1.0):
+            raise ValueError(f"hairjax BSDF: aspect must be finite and in (0, 1], got {aspect!r}")
+        self.aspect = mi.Float(aspect)
         int_ior, ext_ior = float(props.get("int_ior", 1.55)), float(props.get("ext_ior", _EXT_IOR_AIR))
         self.eta = mi.Float(int_ior / ext_ior)
         if props.has_property("sigma_a"):
@@ -222,7 +240,8 @@ class HairjaxBSDF(mi.BSDF):
         """(kernels, the wrapped functions' parameter arguments)."""
         melanin = self.sigma_a is None
         pigment = mi.Color3f(self.eumelanin, self.pheomelanin, 0.0) if melanin else self.sigma_a
-        return _kernels(self.bessel, melanin), (self.eta, pigment, self.beta_m, self.beta_n, self.alpha_deg)
+        kernels = _kernels(self.bessel, melanin, self.cross_section == "random")
+        return kernels, (self.eta, pigment, self.beta_m, self.beta_n, self.alpha_deg, self.aspect)
 
     def eval_pdf(self, ctx, si, wo, active=True):
         (eval_pdf, _), args = self._args()
@@ -265,6 +284,8 @@ class HairjaxBSDF(mi.BSDF):
         callback.put("longitudinal_roughness", self.beta_m, flags)
         callback.put("azimuthal_roughness", self.beta_n, flags)
         callback.put("scale_tilt", self.alpha_deg, flags)
+        if self.cross_section == "random":
+            callback.put("aspect", self.aspect, flags)
 
     def parameters_changed(self, keys):
         pass
@@ -283,5 +304,4 @@ def register():
     mi.register_bsdf("hairjax", lambda props: HairjaxBSDF(props))
 
 
-if mi.variant() is not None:
-    register()
+register()

@@ -126,6 +126,8 @@ def test_options_are_checked(mi):
         mi.load_dict(_exported(bessel="cephes"))
     with pytest.raises(Exception, match="cross_section must be one of"):
         mi.load_dict(_exported(cross_section="ellipse"))
+    with pytest.raises(Exception, match=r"aspect must be finite and in \(0, 1\]"):
+        mi.load_dict(_exported(cross_section="random", aspect=1.5))
 
 
 @pytest.mark.slow
@@ -153,6 +155,21 @@ def test_plugin_renders_like_native_hair_and_as_the_model_says():
         assert c["near"]["ok"] and c["far"]["ok"], (c["params"], c["view"])
         assert e["near_exact"]["ok"] and e["far_exact"]["ok"], (e["params"], e["view"])
         assert not e["near"]["ok"] and e["near"]["max_abs_z"] > 5, (e["params"], e["view"])
+
+
+@pytest.mark.slow
+def test_plugin_renders_an_elliptical_fiber_as_the_model_says():
+    """An elliptical fiber of random orientation (aspect 0.7, cross_section="random") rendered by
+    the plugin agrees with hairjax's exact near-field and far-field prediction for that section
+    (experiments/render_check.py's criterion), and the same render misses the circle's."""
+    plugin = {"bsdf_type": "hairjax", "import": "hairjax.mitsuba",
+              "bsdf_extra": {"bessel": "exact", "cross_section": "random", "aspect": 0.7}}
+    kwargs = dict(spp=64, rows=24, far_spp=256, far_rows=48, rel_limit=0.03, extra=plugin)
+    configs = [("blond", "back"), ("brown", "front")]
+    for record in rc.check("mitsuba", configs, aspect=0.7, **kwargs):
+        assert record["near_exact"]["ok"] and record["far_exact"]["ok"], (record["params"], record["view"])
+    circle = rc.check("mitsuba", configs, **kwargs)  # the same renders, the circle's prediction
+    assert any(not r["near_exact"]["ok"] and r["near_exact"]["max_abs_z"] > 5 for r in circle)
 
 
 @pytest.mark.slow
