@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from ._attenuation import absorb, attenuation_partials, path_geometry, refraction_angle, residual_partials
 from ._azimuthal import azimuthal_scale, incidence_rotation, lobe_offset, trimmed_logistic_log_partials, weighted_trimmed_logistic
 from ._longitudinal import _log_mp_exact_parts, lobe_variance_factor, longitudinal_variance, tilted_with_derivative
-from ._params import HairParams
+from ._params import HairParams, unchecked
 from ._projection import project
 from ._safe import PI
 
@@ -143,4 +143,4 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     else:
         grads = [_sum_to(c, jnp.shape(x)).astype(jnp.result_type(x)) for c, x in zip(contributions, scalars)]
         g_sigma = _sum_to(jnp.stack(c_sigma, -1), jnp.shape(sigma_a)).astype(jnp.result_type(sigma_a))
-    return value, HairParams(grads[0], g_sigma, grads[1], grads[2], grads[3])
+    return value, unchecked(grads[0], g_sigma, grads[1], grads[2], grads[3])

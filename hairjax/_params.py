@@ -1,9 +1,12 @@
 """Fiber parameters as a pytree (``equinox.Module``)."""
 
+import functools
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._validate import BETA, ETA, FINITE, NONNEGATIVE, POSITIVE, check, range_problem, range_rule
 
@@ -25,6 +28,12 @@ class HairParams(eqx.Module):
 
     All fields are arrays, so a new value never recompiles a jitted function, and gradients
     flow to every field.
+
+    Construction from concrete values checks them against :data:`VALUE_RANGES` and raises a
+    ``ValueError`` naming the field and its range. Traced values (under ``jit``, ``vmap``,
+    ``grad``) are checked where the parameters are used, inside the program. A pytree that
+    jax rebuilds (``jax.tree.map``, ``eqx.tree_at``, gradients and cotangents, which may be
+    negative or zero) is not a construction and is not checked.
     """
 
     eta: jnp.ndarray
@@ -40,6 +49,11 @@ class HairParams(eqx.Module):
         self.beta_m = jnp.asarray(beta_m)
         self.beta_n = jnp.asarray(beta_n)
         self.alpha = jnp.asarray(alpha)
+
+    def __check_init__(self):
+        problems = [m for m in (_construction_problem(getattr(self, k), k) for k in _FIELDS) if m]
+        if problems:
+            raise ValueError("; ".join(problems))
 
     @classmethod
     def from_degrees(cls, *, eta=1.55, sigma_a=_DEFAULT_SIGMA_A, beta_m=0.3, beta_n=0.3, alpha_deg=2.0):
@@ -67,6 +81,33 @@ VALUE_RANGES = {
 }
 _FIELDS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
 _FIELD_RULES = tuple((name, range_rule(VALUE_RANGES[name])) for name in _FIELDS)
+
+
+def _construction_problem(value, name):
+    """The message for a concrete ``value`` of field ``name`` outside its range, else None
+    (also None for a tracer: its check is in the program, :func:`params_rules`)."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    v = np.asarray(value, dtype=float)
+    rng = VALUE_RANGES[name]
+    bad = ~(np.isfinite(v) & rng.inside(v))
+    if not bad.any():
+        return None
+    shown = v if v.size == 1 else v[bad][:4]  # a batch: the first few values outside
+    message = range_problem(shown.reshape(()) if v.size == 1 else shown, rng, f"HairParams.{name}")
+    return message if v.size == 1 else f"{message} ({int(bad.sum())} of {v.size} values)"
+
+
+@functools.cache
+def _treedef():
+    return jax.tree.structure(HairParams())
+
+
+def unchecked(eta, sigma_a, beta_m, beta_n, alpha) -> HairParams:
+    """A :class:`HairParams` of values that are not parameters, such as gradients and
+    cotangents (a derivative may be negative, or zero where a parameter must be positive):
+    built as jax rebuilds a pytree, without the range check of construction."""
+    return jax.tree.unflatten(_treedef(), [eta, sigma_a, beta_m, beta_n, alpha])
 
 
 def value_problems(values: dict, prefix: str = "", names: dict = None):

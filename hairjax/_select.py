@@ -24,6 +24,12 @@ fastest measured wins.
 Far field: the search starts at the lowest quadrature order at which the most faithful
 variant (p_max 3 + residual, exact Bessel, float64) passes, and a failing candidate is
 rejected at its first parameter sample over the target (the range's corners come first).
+
+Precision: the reference is computed in float64 whatever the process's setting, inside a
+scoped ``jax.enable_x64(True)`` that leaves the user's global flag as it was. The candidates
+are those the caller can run: float32 and float64 with ``jax_enable_x64`` on, float32 alone
+without it (a float64 configuration would be truncated to float32 there), and the default
+configuration it is compared with is float64 or float32 accordingly.
 """
 
 import functools
@@ -65,6 +71,9 @@ class ModelConfig(NamedTuple):
 
     def __call__(self, params: HairParams, wo, wi, h=None):
         """Evaluate this configuration (inputs cast to its precision)."""
+        if self.dtype == "float64" and not _x64():
+            raise ValueError("this configuration computes in float64, which needs jax_enable_x64: call "
+                             "jax.config.update('jax_enable_x64', True) at startup, or use dtype='float32'")
         cast = lambda x: jnp.asarray(x, self.dtype)  # noqa: E731
         params = jax.tree_util.tree_map(cast, params)
         if self.field == "near":
@@ -83,6 +92,15 @@ class Selection(NamedTuple):
     default_cost_ns: float
 
 
+def _x64() -> bool:
+    return bool(jax.config.read("jax_enable_x64"))
+
+
+def _dtypes():
+    """The precisions a caller can run in this process (see the module docstring)."""
+    return ("float32", "float64") if _x64() else ("float32",)
+
+
 def _proxy_cost(c: ModelConfig) -> float:
     """Relative cost model used only to order the search (the result is timed)."""
     lobes = c.p_max + int(c.residual)
@@ -92,8 +110,8 @@ def _proxy_cost(c: ModelConfig) -> float:
     return (m + az) * (0.7 if c.dtype == "float32" else 1.0)
 
 
-def candidates(field: str):
-    """Every candidate configuration of ``field``, cheapest (by the cost model) first."""
+def candidates(field: str, dtypes=("float32", "float64")):
+    """Every candidate configuration of ``field`` in ``dtypes``, cheapest (by the cost model) first."""
     orders = (None,) if field == "near" else FAR_ORDERS
     out = [
         ModelConfig(field, p, r, b, o, d)
@@ -101,7 +119,7 @@ def candidates(field: str):
         for r in (True, False)
         for b in BESSELS
         for o in orders
-        for d in ("float32", "float64")
+        for d in dtypes
     ]
     return sorted(out, key=_proxy_cost)
 
@@ -202,17 +220,28 @@ def corner_params(ranges: dict):
 
 def _stack(params_list):
     """Parameter samples stacked on a leading axis, with a unit axis to broadcast over the pairs."""
-    fields = ("eta", "sigma_a", "beta_m", "beta_n", "alpha")
-    arrs = {k: np.stack([np.asarray(getattr(p, k), np.float64) for p in params_list]) for k in fields}
+    arrs = {k: np.stack([np.asarray(getattr(p, k), np.float64) for p in params_list]) for k in _FIELDS}
     arrs = {k: (a[:, None] if k != "sigma_a" else a[:, None, :]) for k, a in arrs.items()}
     return HairParams(**arrs)
 
 
 def reference_values(field, params_list, wo, wi, h):
-    """Reference values, (samples, pairs, C)."""
-    if field == "near":
-        return np.asarray(_reference(field, _stack(params_list), wo[None], wi[None], h[None]))
-    return np.stack([np.asarray(_reference(field, p, wo, wi, h)) for p in params_list])
+    """Reference values in float64, (samples, pairs, C), whatever ``jax_enable_x64`` says
+    (computed under a scoped ``jax.enable_x64(True)``)."""
+    wo, wi, h = (np.asarray(x, np.float64) for x in (wo, wi, h))
+    arrays = [{k: np.asarray(getattr(p, k), np.float64) for k in _FIELDS} for p in params_list]
+    with jax.enable_x64(True):
+        params_list = [HairParams(**a) for a in arrays]  # float64 leaves: built inside the scope
+        if field == "near":
+            return np.asarray(_reference(field, _stack(params_list), wo[None], wi[None], h[None]))
+        return np.stack([np.asarray(_reference(field, p, wo, wi, h)) for p in params_list])
+
+
+def _cast(config: ModelConfig, params, wo, wi, h):
+    """The inputs in the configuration's precision, cast before the call (the configuration
+    casts them again, a no-op), so that the error search and :func:`measure_cost` call one
+    program where the shapes agree."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, config.dtype), (params, wo, wi, h))
 
 
 def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor: float = 1e-3, stop_above=None) -> float:
@@ -231,11 +260,12 @@ def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor
         return float(np.max(np.where(np.isfinite(v), e, np.inf)))
 
     if config.field == "near":
-        return error(np.asarray(_compiled(config)(_stack(params_list), wo[None], wi[None], h[None]), np.float64), ref)
+        args = _cast(config, _stack(params_list), wo[None], wi[None], h[None])
+        return error(np.asarray(_compiled(config)(*args), np.float64), ref)
     # The far field's node axis does not broadcast against batched parameters: loop.
     worst = 0.0
     for p, r in zip(params_list, ref):
-        worst = max(worst, error(np.asarray(_compiled(config)(p, wo, wi, h), np.float64), r))
+        worst = max(worst, error(np.asarray(_compiled(config)(*_cast(config, p, wo, wi, h)), np.float64), r))
         if stop_above is not None and worst > stop_above:
             break
     return worst
@@ -246,8 +276,7 @@ def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 1
     on a shared machine the minimum is the least disturbed figure), compiled with
     :func:`hairjax.compiler_options` as the chunked drivers are."""
     wo, wi, h = probe_pairs(pairs, seed=123)
-    dt = config.dtype
-    args = (jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), params), jnp.asarray(wo, dt), jnp.asarray(wi, dt), jnp.asarray(h, dt))
+    args = _cast(config, params, wo, wi, h)
     run = _compiled(config)  # inputs already in the configuration's precision: its casts are no-ops
     run(*args)  # warm-up; raises on bad input
     fn = run.program  # timed without the host's read of the check flag
@@ -308,6 +337,10 @@ def select_model(
     Returns a :class:`Selection`: the configuration, its probe error and measured ns per
     evaluation, and the same for the library's default configuration. If no candidate passes
     (tolerance below what float64 and the largest order reach), raises ``ValueError``.
+
+    The reference is float64 in any case; float64 candidates (and a float64 default) are
+    considered only with ``jax_enable_x64`` on, since they cannot run without it (module
+    docstring).
     """
     if field not in ("near", "far"):
         raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -321,11 +354,12 @@ def select_model(
         params_list = _as_list(params)
     wo, wi, h = probe_pairs(pairs, seed)
     refs = reference_values(field, params_list, wo, wi, h)
+    dtypes = _dtypes()
     target = safety * tolerance
     passing = []
     best_proxy = math.inf
     errors = {}
-    pool = candidates(field)
+    pool = candidates(field, dtypes)
     if field == "far":
         # The quadrature order sets the far field's error floor (aliasing of narrow lobes): an
         # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
@@ -333,7 +367,7 @@ def select_model(
         # ~90 % of the candidates, each one far-field compile and call or more.
         floor_order = None
         for order in FAR_ORDERS:
-            faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, "float64")
+            faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, dtypes[-1])
             e = model_error(faithful, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
             if e <= target:  # passed on every sample: its error is complete, reused by the search below
                 errors[faithful], floor_order = e, order
@@ -348,8 +382,10 @@ def select_model(
             passing.append(c)
             best_proxy = min(best_proxy, _proxy_cost(c))
     if not passing:
-        raise ValueError(f"no candidate reaches {target:.2e} (safety * tolerance) on these parameters")
-    dflt = ModelConfig(field, **(DEFAULT_NEAR if field == "near" else DEFAULT_FAR))
+        hint = "" if _x64() else ("; float64 candidates need jax_enable_x64 "
+                                  "(jax.config.update('jax_enable_x64', True) at startup)")
+        raise ValueError(f"no candidate reaches {target:.2e} (safety * tolerance) on these parameters{hint}")
+    dflt = ModelConfig(field, **dict(DEFAULT_NEAR if field == "near" else DEFAULT_FAR, dtype=dtypes[-1]))
     timed = sorted((measure_cost(c, params_list[0], pairs=time_pairs), c) for c in passing)
     cost, best = timed[0]
     d_err = errors.get(dflt)

@@ -8,6 +8,7 @@ checked function is compiled in every run (docs/performance.md)."""
 import os
 
 import jax
+import peers
 import pytest
 
 jax.config.update("jax_enable_x64", True)
@@ -25,3 +26,32 @@ def dtype(request):
 
 def rtol_for(dtype, f64=1e-10, f32=1e-4):
     return f64 if str(dtype) == "float64" else f32
+
+
+def _peer(variant):
+    ok, reason = peers.mitsuba_status(variant)
+    if not ok:
+        pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def mitsuba_llvm():
+    """Mitsuba 3's vectorised llvm_ad_rgb variant (tests/peers.py), or a skip with the reason
+    and the install hint."""
+    _peer("llvm_ad_rgb")
+
+
+@pytest.fixture(scope="session")
+def mitsuba_scalar():
+    """Mitsuba 3's scalar_rgb variant (needs no LLVM), or a skip with the reason."""
+    _peer("scalar_rgb")
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A peer that dies mid-test (tests/peers.py runs it in a child process) skips the test
+    with the reason, rather than failing it: the peer is missing here, hairjax is not wrong."""
+    try:
+        return (yield)
+    except peers.PeerUnavailable as exc:
+        pytest.skip(str(exc))

@@ -1,20 +1,27 @@
 """Peer implementations for tests and benchmarks: Mitsuba 3's ``hair`` BSDF.
 
-This is a plain helper module (not a test file).  Import it from tests or
-benchmarks and skip when the peer is missing::
+This is a plain helper module (not a test file). Every evaluation runs in a child process
+(``python tests/peers.py --serve``, one per test process, started on first use), so that a
+peer that aborts cannot take the caller down: an LLVM that Dr.Jit loads but cannot compile
+with (Debian's libLLVM 15: ``LLVM ERROR: Cannot select ... fmaximum``) aborts the process
+that runs the kernel, for some parameter sets and not others, and no ``try`` in that process
+could catch it. When the child dies, or Mitsuba is missing, the call raises
+:class:`PeerUnavailable` with the reason and the install hint; tests/conftest.py turns that
+into a skip. ::
 
-    from peers import mitsuba_variants, MITSUBA_SKIP_REASON, mitsuba_hair_eval
-    pytestmark = pytest.mark.skipif("llvm_ad_rgb" not in mitsuba_variants(),
-                                    reason=MITSUBA_SKIP_REASON)
+    import peers
+    ok, reason = peers.mitsuba_status("llvm_ad_rgb")   # a probe eval, grad and sample
+    value = peers.mitsuba_hair_eval(wi, wo, eta=1.55, sigma_a=(0.2, 0.4, 0.8),
+                                    beta_m=0.3, beta_n=0.3, alpha_deg=2.0)
 
-Install: ``pip install mitsuba`` (wheel ships drjit and all variants) and, for
-the vectorised ``llvm_*`` variants, Debian's ``apt-get install -y libllvm19``.
-No environment variable is needed: Dr.Jit globs
-``/usr/lib/{x86_64-linux-gnu,aarch64-linux-gnu,wsl/lib}/libLLVM*.so.*`` and
-finds ``libLLVM.so.19.1``.  ``DRJIT_LIBLLVM_PATH=/path/to/libLLVM.so``
-overrides the search (for LLVM installed elsewhere).  ``scalar_rgb`` needs no
-LLVM.  Verified with mitsuba 3.9.1 / drjit 1.5.0.  All Mitsuba variants used
-here compute in float32.
+Install: ``pip install mitsuba`` (the wheel ships drjit and all variants) and, for the
+vectorised ``llvm_*`` variants, a libLLVM that Dr.Jit can compile with: Debian's
+``apt-get install -y libllvm19`` (libLLVM 14 is refused by Dr.Jit as too old; 15 loads and
+then aborts). No environment variable is needed: Dr.Jit globs
+``/usr/lib/{x86_64-linux-gnu,aarch64-linux-gnu,wsl/lib}/libLLVM*.so.*`` and finds
+``libLLVM.so.19.1``; ``DRJIT_LIBLLVM_PATH=/path/to/libLLVM.so`` overrides the search (the
+child inherits the environment). ``scalar_rgb`` needs no LLVM. Verified with mitsuba 3.9.1 /
+drjit 1.5.0. All Mitsuba variants used here compute in float32.
 
 What Mitsuba's ``hair`` plugin computes (src/bsdfs/hair.cpp,
 include/mitsuba/core/warp.h; transcribed in numpy and checked against the
@@ -120,37 +127,65 @@ eval:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import functools
 import math
+import os
+import pickle
+import select
+import struct
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
 
 __all__ = [
+    "INSTALL_HINT",
     "MITSUBA_VARIANTS",
-    "MITSUBA_SKIP_REASON",
-    "mitsuba_variants",
+    "PeerUnavailable",
     "mitsuba_hair_eval",
     "mitsuba_hair_grad",
     "mitsuba_hair_sample",
+    "mitsuba_status",
+    "mitsuba_traverse",
+    "mitsuba_variants",
 ]
 
 MITSUBA_VARIANTS = ("llvm_ad_rgb", "scalar_rgb")
 
-_INSTALL_HINT = (
-    "install the Mitsuba peer with `pip install mitsuba` and, for the "
-    "vectorised llvm_ad_rgb variant, `apt-get install -y libllvm19` (Debian; "
-    "or set DRJIT_LIBLLVM_PATH=/path/to/libLLVM.so)"
+INSTALL_HINT = (
+    "install the Mitsuba peer with `pip install mitsuba` and, for its vectorised llvm_ad_rgb "
+    "variant, a libLLVM Dr.Jit can compile with (Debian: `apt-get install -y libllvm19`; "
+    "the stock libLLVM 14 and 15 do not work; or set DRJIT_LIBLLVM_PATH=/path/to/libLLVM.so)"
 )
+
+# Seconds one peer call may take before its process is taken as hung (the largest test call,
+# 2000 pairs, takes well under a second once Mitsuba is imported).
+CALL_TIMEOUT_S = 600.0
+
+
+class PeerUnavailable(RuntimeError):
+    """The peer cannot be used here: Mitsuba is missing, lacks the variant, or its process
+    died (aborted, killed or hung) while evaluating; the message says which, and how to
+    install it."""
+
+
+class PeerError(RuntimeError):
+    """The peer raised an ordinary exception (e.g. a parameter out of its range)."""
+
+
+# ---------------------------------------------------------------------------------------
+# In-process helpers: they run inside the peer's child process, and in the benchmarks,
+# which time Mitsuba in their own process.
 
 
 def _import_mitsuba():
     try:
-        import mitsuba  # noqa: F401
         import drjit  # noqa: F401
+        import mitsuba
     except Exception as exc:  # ImportError, or a broken binary wheel
         return None, None, f"{type(exc).__name__}: {exc}"
     return mitsuba, drjit, None
@@ -167,80 +202,6 @@ def _variant(name):
     finally:
         if old is not None and old != name:
             mi.set_variant(old)
-
-
-# A hair eval in a child process: an LLVM that Dr.Jit loads but cannot compile with (e.g.
-# Debian's libLLVM 15: "LLVM ERROR: Cannot select ... fmaximum") aborts the process, which
-# no try/except in this one could catch.
-_LLVM_SMOKE = """
-import numpy as np, drjit as dr, mitsuba as mi
-mi.set_variant("llvm_ad_rgb")
-rng = np.random.default_rng(0)  # array inputs: Dr.Jit folds literal constants away
-wi = rng.normal(size=(3, 16)).astype(np.float32)
-wi /= np.linalg.norm(wi, axis=0)
-wi[2] = np.abs(wi[2])
-wo = rng.normal(size=(3, 16)).astype(np.float32)
-wo /= np.linalg.norm(wo, axis=0)
-si = dr.zeros(mi.SurfaceInteraction3f, 16)
-si.wi = mi.Vector3f(*wi)
-value = mi.load_dict({"type": "hair"}).eval(mi.BSDFContext(), si, mi.Vector3f(*wo))
-dr.eval(value)
-assert np.all(np.isfinite(np.asarray(value)))
-"""
-
-
-def _llvm_smoke_test():
-    """Raise if the llvm variant cannot evaluate the hair BSDF (checked in a child process)."""
-    try:
-        run = subprocess.run([sys.executable, "-c", _LLVM_SMOKE], capture_output=True, text=True, timeout=300)
-    except subprocess.TimeoutExpired:
-        raise RuntimeError("a 16-pair llvm_ad_rgb hair eval did not finish in 300 s") from None
-    if run.returncode != 0:
-        lines = [ln for ln in (run.stderr + run.stdout).splitlines() if ln.strip() and not ln.lstrip().startswith("0x")]
-        raise RuntimeError(f"a 16-pair llvm_ad_rgb hair eval failed (exit {run.returncode}: {lines[0] if lines else 'no output'}); "
-                           "this Dr.Jit needs a newer libLLVM (19 works)")
-
-
-@functools.lru_cache(maxsize=None)
-def _probe():
-    """Return (available variants, reason string)."""
-    mi, dr, err = _import_mitsuba()
-    if mi is None:
-        return (), f"mitsuba is not importable ({err}); {_INSTALL_HINT}"
-    have, missing = [], []
-    for v in MITSUBA_VARIANTS:
-        try:
-            if v.startswith("llvm") and not dr.has_backend(dr.JitBackend.LLVM):
-                raise RuntimeError("Dr.Jit found no libLLVM shared library")
-            if v not in mi.variants():
-                raise RuntimeError("variant not compiled into this wheel")
-            with _variant(v):
-                mi.load_dict({"type": "hair"})
-            if v.startswith("llvm"):
-                _llvm_smoke_test()
-            have.append(v)
-        except Exception as exc:
-            missing.append(f"{v}: {exc}")
-    if missing:
-        reason = "Mitsuba variants unavailable (" + "; ".join(missing) + "); "
-        reason += _INSTALL_HINT
-    else:
-        reason = "Mitsuba peer available (" + ", ".join(have) + ")"
-    return tuple(have), reason
-
-
-def mitsuba_variants():
-    """Available variants among ("llvm_ad_rgb", "scalar_rgb"); [] if no mitsuba."""
-    try:
-        return list(_probe()[0])
-    except Exception:
-        return []
-
-
-try:
-    MITSUBA_SKIP_REASON = _probe()[1]
-except Exception as _exc:  # never raise at import
-    MITSUBA_SKIP_REASON = f"Mitsuba probe failed ({_exc}); {_INSTALL_HINT}"
 
 
 def _bsdf_dict(eta, sigma_a, beta_m, beta_n, alpha_deg):
@@ -279,34 +240,36 @@ def _si(mi, dr, wi):
     return si
 
 
-def mitsuba_hair_eval(wi, wo, *, eta, sigma_a, beta_m, beta_n, alpha_deg,
-                      variant="llvm_ad_rgb"):
-    """Mitsuba ``hair`` BSDF ``eval`` (cosine-weighted, as Mitsuba returns it).
 
-    wi, wo: (N, 3) unit vectors in Mitsuba's local shading frame (y = fiber
-    tangent, z = normal); ``wi`` is si.wi (toward the viewer), ``wo`` the other
-    direction.  eta = int_ior (ext_ior = 1), sigma_a: RGB absorption (3,),
-    beta_m / beta_n in [0, 1], alpha_deg: scale tilt in degrees.
-    Returns float64 numpy (N, 3) (computed in float32 by Mitsuba).
-    llvm variants: one vectorised call; scalar variants: a Python loop.
-    """
-    wi, wo = _dirs(wi, wo)
-    d = _bsdf_dict(eta, sigma_a, beta_m, beta_n, alpha_deg)
-    with _variant(variant) as mi:
-        import drjit as dr
-        bsdf = mi.load_dict(d)
-        ctx = mi.BSDFContext()
-        if variant.startswith("scalar"):
-            out = np.empty((wi.shape[0], 3))
-            si = mi.SurfaceInteraction3f()
-            for i in range(wi.shape[0]):
-                si.wi = mi.Vector3f(*map(float, wi[i]))
-                out[i] = np.asarray(
-                    bsdf.eval(ctx, si, mi.Vector3f(*map(float, wo[i]))),
-                    dtype=float).reshape(3)
-            return out
-        val = bsdf.eval(ctx, _si(mi, dr, wi), _vec(mi, wo))
-        return np.asarray(val, dtype=np.float64).reshape(3, -1).T.copy()
+class _Unavailable(Exception):
+    """Raised in the child when Mitsuba or the variant is missing (sent back as a reason)."""
+
+
+def _mitsuba_for(variant):
+    mi, dr, err = _import_mitsuba()
+    if mi is None:
+        raise _Unavailable(f"mitsuba is not importable ({err})")
+    if variant not in mi.variants():
+        raise _Unavailable(f"variant {variant} is not compiled into this Mitsuba wheel")
+    if variant.startswith("llvm") and not dr.has_backend(dr.JitBackend.LLVM):
+        raise _Unavailable("Dr.Jit found no usable libLLVM shared library")
+    mi.set_variant(variant)
+    return mi, dr
+
+
+def _eval_here(variant, wi, wo, params):
+    mi, dr = _mitsuba_for(variant)
+    bsdf = mi.load_dict(_bsdf_dict(**params))
+    ctx = mi.BSDFContext()
+    if variant.startswith("scalar"):
+        out = np.empty((wi.shape[0], 3))
+        si = mi.SurfaceInteraction3f()
+        for i in range(wi.shape[0]):
+            si.wi = mi.Vector3f(*map(float, wi[i]))
+            out[i] = np.asarray(bsdf.eval(ctx, si, mi.Vector3f(*map(float, wo[i]))), dtype=float).reshape(3)
+        return out
+    val = bsdf.eval(ctx, _si(mi, dr, wi), _vec(mi, wo))
+    return np.asarray(val, dtype=np.float64).reshape(3, -1).T.copy()
 
 
 _GRAD_KEYS = {
@@ -318,8 +281,242 @@ _GRAD_KEYS = {
 }
 
 
-def mitsuba_hair_grad(wi, wo, *, eta, sigma_a, beta_m, beta_n, alpha_deg,
-                      variant="llvm_ad_rgb"):
+def _grad_here(variant, wi, wo, params):
+    mi, dr = _mitsuba_for(variant)
+    bsdf = mi.load_dict(_bsdf_dict(**params))
+    traversed = mi.traverse(bsdf)
+    for key in _GRAD_KEYS.values():
+        x = traversed[key]
+        dr.enable_grad(x)
+        traversed[key] = x
+    traversed.update()
+    val = bsdf.eval(mi.BSDFContext(), _si(mi, dr, wi), _vec(mi, wo))
+    dr.backward(dr.sum(val.x + val.y + val.z))
+    out = {}
+    for name, key in _GRAD_KEYS.items():
+        g = np.asarray(dr.grad(traversed[key]), dtype=np.float64).reshape(-1)
+        out[name] = g if name == "sigma_a" else float(g[0])
+    out["alpha"] = out["alpha_deg"] * 180.0 / math.pi
+    return out
+
+
+def _sample_here(variant, wi, u1, u2, params):
+    mi, dr = _mitsuba_for(variant)
+    bsdf = mi.load_dict(_bsdf_dict(**params))
+    u2 = np.ascontiguousarray(u2)
+    bs, w = bsdf.sample(mi.BSDFContext(), _si(mi, dr, wi), mi.Float(u1),
+                        mi.Point2f(np.ascontiguousarray(u2[:, 0]), np.ascontiguousarray(u2[:, 1])))
+    return {
+        "wo": np.asarray(bs.wo, dtype=np.float64).reshape(3, -1).T.copy(),
+        "pdf": np.asarray(bs.pdf, dtype=np.float64).reshape(-1),
+        "weight": np.asarray(w, dtype=np.float64).reshape(3, -1).T.copy(),
+    }
+
+
+def _traverse_here(variant, bsdf_dict, keys):
+    mi, _ = _mitsuba_for(variant)
+    traversed = mi.traverse(mi.load_dict(bsdf_dict))
+    return {key: np.asarray(traversed[key], dtype=np.float64) for key in keys}
+
+
+_PROBE_PARAMS = dict(eta=1.55, sigma_a=(0.2, 0.4, 0.8), beta_m=0.1, beta_n=0.05, alpha_deg=-3.0)
+
+
+def _probe_here(variant):
+    """What the tests call, on 64 pairs over the whole sphere, with tilt and low roughness:
+    eval, and for the AD variants grad and sample. Returns nothing: it either runs or the
+    reason comes back (or the process dies, which the parent reports)."""
+    _mitsuba_for(variant)
+    rng = np.random.default_rng(0)  # array inputs: Dr.Jit folds literal constants away
+    wi, wo = (_random_dirs(rng, 64).astype(np.float32) for _ in range(2))
+    _eval_here(variant, wi, wo, _PROBE_PARAMS)
+    if "_ad_" in variant:
+        _grad_here(variant, wi, wo, _PROBE_PARAMS)
+        u1, u2 = rng.random(64).astype(np.float32), rng.random((64, 2)).astype(np.float32)
+        _sample_here(variant, wi, u1, u2, _PROBE_PARAMS)
+
+
+_HANDLERS = {
+    "eval": _eval_here,
+    "grad": _grad_here,
+    "sample": _sample_here,
+    "traverse": _traverse_here,
+    "probe": _probe_here,
+}
+
+
+# ---------------------------------------------------------------------------------------
+# The child process and its protocol: length-prefixed pickles on the child's stdin and on
+# a copy of its stdout; whatever Mitsuba or LLVM prints goes to stderr, kept in a file.
+
+_HEADER = struct.Struct("<Q")
+
+
+def _write_frame(stream, obj):
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_HEADER.pack(len(data)) + data)
+    stream.flush()
+
+
+def _serve():
+    """The child's loop: read (name, args), run the handler, reply (kind, payload)."""
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # stray prints must not corrupt the replies
+    inp = sys.stdin.buffer
+    while True:
+        header = inp.read(_HEADER.size)
+        if len(header) < _HEADER.size:
+            return  # the parent closed the pipe
+        name, args = pickle.loads(inp.read(_HEADER.unpack(header)[0]))
+        try:
+            reply = ("ok", _HANDLERS[name](*args))
+        except _Unavailable as exc:
+            reply = ("unavailable", str(exc))
+        except Exception as exc:  # Mitsuba's exceptions need not pickle: send the text
+            reply = ("error", f"{type(exc).__name__}: {exc}")
+        _write_frame(out, reply)
+
+
+class _Died(Exception):
+    pass
+
+
+def _informative(text):
+    """The line of a dead child's stderr that says why (LLVM's DAG dump lines are skipped)."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("0x")]
+    for key in ("LLVM ERROR", "Fatal Python error", "jit_llvm_init", "Error", "error"):
+        for ln in lines:
+            if key in ln:
+                return ln[:300]
+    return lines[-1][:300] if lines else "no output"
+
+
+class _Child:
+    def __init__(self):
+        self.stderr = tempfile.TemporaryFile()
+        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--serve"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr)
+
+    def _read(self, n, deadline):
+        buf = bytearray()
+        fd = self.proc.stdout.fileno()
+        while len(buf) < n:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                self.proc.kill()
+                raise _Died(f"no answer in {CALL_TIMEOUT_S:.0f} s")
+            chunk = os.read(fd, n - len(buf))
+            if not chunk:
+                raise _Died(self._death())
+            buf += chunk
+        return bytes(buf)
+
+    def _death(self):
+        code = self.proc.wait()
+        self.stderr.seek(0)
+        return f"exit {code}: {_informative(self.stderr.read().decode(errors='replace'))}"
+
+    def stderr_since(self, pos):
+        self.stderr.seek(pos)
+        return self.stderr.read().decode(errors="replace")
+
+    def call(self, name, *args):
+        """(kind, payload) from the child; _Died if it dies or hangs."""
+        deadline = time.monotonic() + CALL_TIMEOUT_S
+        try:
+            _write_frame(self.proc.stdin, (name, args))
+        except (BrokenPipeError, OSError):
+            raise _Died(self._death()) from None
+        (n,) = _HEADER.unpack(self._read(_HEADER.size, deadline))
+        return pickle.loads(self._read(n, deadline))
+
+    def close(self):
+        with contextlib.suppress(Exception):
+            self.proc.stdin.close()
+            self.proc.wait(timeout=10)
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+_child = None
+_broken = {}  # variant -> why it cannot be used here (fixed for the life of this process)
+
+
+def _call(variant, name, *args):
+    global _child
+    if variant in _broken:
+        raise PeerUnavailable(_broken[variant])
+    if _child is None:
+        _child = _Child()
+        atexit.register(_child.close)
+    pos = _child.stderr.seek(0, os.SEEK_END)
+    try:
+        kind, payload = _child.call(name, variant, *args)
+    except _Died as died:
+        _child = None
+        llvm = os.environ.get("DRJIT_LIBLLVM_PATH")
+        where = f" (DRJIT_LIBLLVM_PATH={llvm})" if llvm else ""
+        _broken[variant] = (f"Mitsuba's {variant} peer process died in {name}{where}, {died}; "
+                            f"{INSTALL_HINT}")
+        raise PeerUnavailable(_broken[variant]) from None
+    if kind == "ok":
+        return payload
+    if kind == "unavailable":
+        said = _informative(_child.stderr_since(pos))
+        _broken[variant] = f"Mitsuba {variant} unavailable ({payload}" + (
+            f"; Dr.Jit: {said}" if said != "no output" else "") + f"); {INSTALL_HINT}"
+        raise PeerUnavailable(_broken[variant])
+    raise PeerError(f"Mitsuba {variant} {name}: {payload}")
+
+
+# ---------------------------------------------------------------------------------------
+# The public functions (each call runs in the child).
+
+
+@functools.lru_cache(maxsize=None)
+def mitsuba_status(variant="llvm_ad_rgb"):
+    """(True, description) if ``variant`` evaluates, differentiates and samples here (a
+    64-pair probe, in the child process), else (False, reason with the install hint)."""
+    if variant not in MITSUBA_VARIANTS:
+        raise ValueError(f"variant must be one of {MITSUBA_VARIANTS}, got {variant!r}")
+    try:
+        _call(variant, "probe")
+    except PeerUnavailable as exc:
+        return False, str(exc)
+    except PeerError as exc:
+        return False, f"{exc}; {INSTALL_HINT}"
+    return True, f"Mitsuba peer available ({variant})"
+
+
+def mitsuba_variants():
+    """The variants among ("llvm_ad_rgb", "scalar_rgb") that pass :func:`mitsuba_status`."""
+    return [v for v in MITSUBA_VARIANTS if mitsuba_status(v)[0]]
+
+
+def __getattr__(name):
+    if name == "MITSUBA_SKIP_REASON":  # computed on first use: it starts the child
+        return "; ".join(mitsuba_status(v)[1] for v in MITSUBA_VARIANTS)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def mitsuba_hair_eval(wi, wo, *, eta, sigma_a, beta_m, beta_n, alpha_deg, variant="llvm_ad_rgb"):
+    """Mitsuba ``hair`` BSDF ``eval`` (cosine-weighted, as Mitsuba returns it).
+
+    wi, wo: (N, 3) unit vectors in Mitsuba's local shading frame (y = fiber
+    tangent, z = normal); ``wi`` is si.wi (toward the viewer), ``wo`` the other
+    direction.  eta = int_ior (ext_ior = 1), sigma_a: RGB absorption (3,),
+    beta_m / beta_n in [0, 1], alpha_deg: scale tilt in degrees.
+    Returns float64 numpy (N, 3) (computed in float32 by Mitsuba).
+    llvm variants: one vectorised call; scalar variants: a loop in the child.
+    Raises PeerUnavailable when the peer is missing or its process dies.
+    """
+    wi, wo = _dirs(wi, wo)
+    params = dict(eta=eta, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg)
+    return _call(variant, "eval", wi, wo, params)
+
+
+def mitsuba_hair_grad(wi, wo, *, eta, sigma_a, beta_m, beta_n, alpha_deg, variant="llvm_ad_rgb"):
     """Gradients of sum(eval) (over all N and the 3 channels), via Dr.Jit AD.
 
     Same inputs as :func:`mitsuba_hair_eval`; ``variant`` must be an ``*_ad_*``
@@ -336,28 +533,11 @@ def mitsuba_hair_grad(wi, wo, *, eta, sigma_a, beta_m, beta_n, alpha_deg,
     if "_ad_" not in variant:
         raise ValueError(f"variant {variant!r} has no AD; use llvm_ad_rgb")
     wi, wo = _dirs(wi, wo)
-    d = _bsdf_dict(eta, sigma_a, beta_m, beta_n, alpha_deg)
-    with _variant(variant) as mi:
-        import drjit as dr
-        bsdf = mi.load_dict(d)
-        params = mi.traverse(bsdf)
-        for key in _GRAD_KEYS.values():
-            x = params[key]
-            dr.enable_grad(x)
-            params[key] = x
-        params.update()
-        val = bsdf.eval(mi.BSDFContext(), _si(mi, dr, wi), _vec(mi, wo))
-        dr.backward(dr.sum(val.x + val.y + val.z))
-        out = {}
-        for name, key in _GRAD_KEYS.items():
-            g = np.asarray(dr.grad(params[key]), dtype=np.float64).reshape(-1)
-            out[name] = g if name == "sigma_a" else float(g[0])
-        out["alpha"] = out["alpha_deg"] * 180.0 / math.pi
-        return out
+    params = dict(eta=eta, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg)
+    return _call(variant, "grad", wi, wo, params)
 
 
-def mitsuba_hair_sample(wi, u1, u2, *, eta, sigma_a, beta_m, beta_n,
-                        alpha_deg, variant="llvm_ad_rgb"):
+def mitsuba_hair_sample(wi, u1, u2, *, eta, sigma_a, beta_m, beta_n, alpha_deg, variant="llvm_ad_rgb"):
     """Mitsuba ``hair`` ``bsdf.sample(ctx, si, u1, u2)``, vectorised.
 
     wi: (N, 3) as in :func:`mitsuba_hair_eval`; u1: (N,) lobe-selection
@@ -366,22 +546,17 @@ def mitsuba_hair_sample(wi, u1, u2, *, eta, sigma_a, beta_m, beta_n,
     """
     if variant.startswith("scalar"):
         raise ValueError("mitsuba_hair_sample supports llvm variants only")
-    wi = np.atleast_2d(np.asarray(wi, dtype=np.float32))
-    u1 = np.ascontiguousarray(np.broadcast_to(
-        np.asarray(u1, dtype=np.float32), (wi.shape[0],)))
-    u2 = np.broadcast_to(np.asarray(u2, dtype=np.float32), (wi.shape[0], 2))
-    d = _bsdf_dict(eta, sigma_a, beta_m, beta_n, alpha_deg)
-    with _variant(variant) as mi:
-        import drjit as dr
-        bsdf = mi.load_dict(d)
-        bs, w = bsdf.sample(mi.BSDFContext(), _si(mi, dr, wi), mi.Float(u1),
-                            mi.Point2f(np.ascontiguousarray(u2[:, 0]),
-                                       np.ascontiguousarray(u2[:, 1])))
-        return {
-            "wo": np.asarray(bs.wo, dtype=np.float64).reshape(3, -1).T.copy(),
-            "pdf": np.asarray(bs.pdf, dtype=np.float64).reshape(-1),
-            "weight": np.asarray(w, dtype=np.float64).reshape(3, -1).T.copy(),
-        }
+    wi = np.ascontiguousarray(np.atleast_2d(np.asarray(wi, dtype=np.float32)))
+    u1 = np.ascontiguousarray(np.broadcast_to(np.asarray(u1, dtype=np.float32), (wi.shape[0],)))
+    u2 = np.ascontiguousarray(np.broadcast_to(np.asarray(u2, dtype=np.float32), (wi.shape[0], 2)))
+    params = dict(eta=eta, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg)
+    return _call(variant, "sample", wi, u1, u2, params)
+
+
+def mitsuba_traverse(bsdf_dict, keys, *, variant="scalar_rgb"):
+    """The values of ``mi.traverse(mi.load_dict(bsdf_dict))`` at ``keys``, as
+    {key: float64 numpy array}."""
+    return _call(variant, "traverse", bsdf_dict, tuple(keys))
 
 
 def _random_dirs(rng, n):
@@ -391,18 +566,18 @@ def _random_dirs(rng, n):
 
 def _main():
     """Sanity check + timing: ``python tests/peers.py``."""
-    print("variants:", mitsuba_variants())
-    print("reason:", MITSUBA_SKIP_REASON)
-    if not mitsuba_variants():
+    for v in MITSUBA_VARIANTS:
+        print(v, mitsuba_status(v))
+    variants = mitsuba_variants()
+    if not variants:
         return
-    kw = dict(eta=1.55, sigma_a=(0.2, 0.4, 0.8), beta_m=0.3, beta_n=0.3,
-              alpha_deg=2.0)
+    kw = dict(eta=1.55, sigma_a=(0.2, 0.4, 0.8), beta_m=0.3, beta_n=0.3, alpha_deg=2.0)
     rng = np.random.default_rng(1)
     wi, wo = _random_dirs(rng, 5), _random_dirs(rng, 5)
     np.set_printoptions(precision=6, suppress=False, linewidth=120)
-    for v in mitsuba_variants():
+    for v in variants:
         print(v, "eval:\n", mitsuba_hair_eval(wi, wo, variant=v, **kw))
-    if "llvm_ad_rgb" not in mitsuba_variants():
+    if "llvm_ad_rgb" not in variants:
         return
     print("grad:", mitsuba_hair_grad(wi, wo, **kw))
     s = mitsuba_hair_sample(wi, rng.random(5), rng.random((5, 2)), **kw)
@@ -416,7 +591,7 @@ def _main():
     for _ in range(reps):
         mitsuba_hair_eval(wi, wo, **kw)
     t_full = (time.perf_counter() - t0) / reps
-    # kernel only: directions already on the Dr.Jit side
+    # kernel only, in this process: directions already on the Dr.Jit side
     with _variant("llvm_ad_rgb") as mi:
         import drjit as dr
         bsdf = mi.load_dict(_bsdf_dict(**kw))
@@ -432,11 +607,13 @@ def _main():
             dr.eval(r)
             dr.sync_thread()
         t_kernel = (time.perf_counter() - t0) / reps
-    import os
     print(f"llvm_ad_rgb, N={n}, {os.cpu_count()} CPU cores: "
-          f"mitsuba_hair_eval {t_full / n * 1e9:.1f} ns/eval (incl. numpy "
-          f"transfer + load_dict); kernel only {t_kernel / n * 1e9:.1f} ns/eval")
+          f"mitsuba_hair_eval {t_full / n * 1e9:.1f} ns/eval (incl. the transfer to and from the "
+          f"child process and load_dict); kernel only {t_kernel / n * 1e9:.1f} ns/eval")
 
 
 if __name__ == "__main__":
-    _main()
+    if sys.argv[1:] == ["--serve"]:
+        _serve()
+    else:
+        _main()

@@ -8,6 +8,7 @@ numbers are in tests/test_compat.py.
 import functools
 import itertools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -346,16 +347,20 @@ def test_direction_rule_reads_the_decoded_length(dtype):
 
 
 def test_invalid_parameters_name_the_field():
+    """Bad values that reach bcsdf (here through eqx.tree_at, as a traced value would: a
+    concrete one is refused by HairParams itself, tests/test_params.py) raise naming
+    params.<field>; bad shapes and options raise ValueError."""
     wo, wi = jnp.asarray(_direction(0.3, 0.0)), jnp.asarray(_direction(-0.3, 2.0))
     bad = {
-        "params.eta": hairjax.HairParams(eta=0.9),
-        "params.sigma_a": hairjax.HairParams(sigma_a=[-0.1, 0.2, 0.3]),
-        "params.beta_m": hairjax.HairParams(beta_m=0.0),
-        "params.beta_n": hairjax.HairParams(beta_n=1.5),
-        "params.alpha": hairjax.HairParams(alpha=jnp.nan),
+        "eta": 0.9,
+        "sigma_a": jnp.array([-0.1, 0.2, 0.3]),
+        "beta_m": 0.0,
+        "beta_n": 1.5,
+        "alpha": jnp.nan,
     }
-    for name, params in bad.items():
-        with pytest.raises(Exception, match=name.replace(".", r"\.")):
+    for name, value in bad.items():
+        params = eqx.tree_at(lambda p, name=name: getattr(p, name), hairjax.HairParams(), jnp.asarray(value))
+        with pytest.raises(Exception, match=rf"params\.{name} must be"):
             hairjax.bcsdf(params, wo, wi, 0.0)
     with pytest.raises(Exception, match="h must be"):
         hairjax.bcsdf(hairjax.HairParams(), wo, wi, 1.5)
@@ -520,4 +525,4 @@ def test_closed_gradient_bad_options():
     with pytest.raises(ValueError, match="cotangent of shape"):
         hairjax.bcsdf_value_and_grad(hairjax.HairParams(), wo, wi, 0.0, jnp.ones(4))
     with pytest.raises(Exception, match=r"params\.beta_m"):
-        hairjax.bcsdf_value_and_grad(hairjax.HairParams(beta_m=0.0), wo, wi, 0.0)
+        hairjax.bcsdf_value_and_grad(eqx.tree_at(lambda p: p.beta_m, hairjax.HairParams(), 0.0), wo, wi, 0.0)

@@ -6,6 +6,7 @@ of the same loss on all samples at once.
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -183,7 +184,7 @@ def test_chunked_checks_are_deferred_out_of_the_program_and_still_raise():
     loss = lambda p, a, b, c: jnp.sum(hairjax.bcsdf(p, a, b, c))  # noqa: E731
     closed = lambda p, a, b, c: jnp.sum(hairjax.bcsdf(p, a, b, c, gradient="closed"))  # noqa: E731
     bad_wo = wo.at[9].set(wo[9] * 1.01)  # in the last, short chunk
-    bad_params = hairjax.HairParams(1.55, jnp.array([0.2, 0.5, 1.0]), 0.0, 0.35, 0.035)
+    bad_params = eqx.tree_at(lambda p: p.beta_m, PARAMS, 0.0)  # as a traced value could be
     for args, match in (((PARAMS, wo, wi, _bad_h_at(h, 6)), "h must be finite and in"),
                         ((PARAMS, bad_wo, wi, h), "wo must be a finite unit vector"),
                         ((bad_params, wo, wi, h), r"params\.beta_m")):

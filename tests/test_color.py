@@ -14,12 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import rtol_for
 from jax.test_util import check_grads
 
 import hairjax
 from hairjax import _color
-
-from conftest import rtol_for
 
 PBRT_EU = (0.419, 0.697, 1.37)
 PBRT_PHEO = (0.187, 0.4, 1.05)

@@ -3,8 +3,9 @@
 - pbrt-v3: its ``Hair.Values`` table (``shared/data/pbrt-v3-hair-values.csv``, described in
   ``shared/data/README.md``): 140 evaluations of pbrt-v3's float32 ``HairBSDF`` (eta = 1.55,
   alpha = 0, grey sigma_a) of f, Pdf and Sample_f, which pbrt's test checked to 1e-5.
-- Mitsuba 3: the installed ``hair`` plugin through ``tests/peers.py`` (float32), skipped with
-  ``peers.MITSUBA_SKIP_REASON`` when it is not importable.
+- Mitsuba 3: the installed ``hair`` plugin through ``tests/peers.py`` (float32, in a child
+  process), skipped with the reason and the install hint when it is missing or cannot run
+  (the ``mitsuba_llvm`` fixture, tests/conftest.py).
 """
 
 import functools
@@ -14,12 +15,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import peers
 import pytest
 
 import hairjax
 from hairjax import compat
-
-import peers
 
 _HERE = Path(__file__).resolve().parent
 _CSV_NAME = "pbrt-v3-hair-values.csv"
@@ -32,7 +32,7 @@ _CSV_CANDIDATES = [
 ]
 CSV_PATH = next((p for p in _CSV_CANDIDATES if p is not None and p.is_file()), None)
 needs_csv = pytest.mark.skipif(CSV_PATH is None, reason=f"{_CSV_NAME} not found (set HAIRJAX_PBRT_CSV)")
-needs_mitsuba = pytest.mark.skipif(not peers.mitsuba_variants(), reason=peers.MITSUBA_SKIP_REASON)
+needs_mitsuba = pytest.mark.usefixtures("mitsuba_llvm")
 
 mitsuba_eval = jax.jit(compat.mitsuba_eval, static_argnames="bessel")
 

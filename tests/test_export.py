@@ -11,6 +11,7 @@ import math
 import re
 
 import numpy as np
+import peers
 import pytest
 
 import hairjax
@@ -49,12 +50,10 @@ def test_mitsuba_dict():
     json.dumps(d)
 
 
-def test_mitsuba_dict_loads_in_mitsuba():
-    """If Mitsuba 3 is installed, the dictionary loads and keeps the values (its traverse keys)."""
-    mi = pytest.importorskip("mitsuba")
-    mi.set_variant("scalar_rgb")
-    bsdf = mi.load_dict(export.to_mitsuba(RESULT))
-    params = mi.traverse(bsdf)
+def test_mitsuba_dict_loads_in_mitsuba(mitsuba_scalar):
+    """If Mitsuba 3 is installed, the dictionary loads and keeps the values (its traverse keys,
+    read through tests/peers.py)."""
+    params = peers.mitsuba_traverse(export.to_mitsuba(RESULT), ["eta", "scale_tilt"])
     assert float(params["eta"]) == pytest.approx(1.56, rel=1e-6)
     assert float(params["scale_tilt"]) == pytest.approx(2.5, rel=1e-6)
 

@@ -11,6 +11,7 @@ with the sampler.
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
@@ -375,4 +376,4 @@ def test_validation_messages():
     with pytest.raises(Exception, match=r"h must be finite and in \[-1, 1\]"):
         hairjax.pdf(params, wo, wo, 1.5)
     with pytest.raises(Exception, match=r"params.beta_n must be finite and in \(0, 1\]"):
-        hairjax.sample(hairjax.HairParams(beta_n=0.0), wo, 0.0, np.zeros(4))
+        hairjax.sample(eqx.tree_at(lambda p: p.beta_n, params, 0.0), wo, 0.0, np.zeros(4))

@@ -9,7 +9,6 @@ projected 2D formulation is exact (the seed note).
 
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
