@@ -57,7 +57,8 @@ class HairParams(eqx.Module):
 
 # The allowed range of every physical value a user can give: the fields of HairParams, and
 # what fits and result files add (the fit's overall scale, melanin concentrations, the tilt
-# in degrees). One table for the run-time checks below, fit starts, result files and the CLI.
+# in degrees, an elliptical section's aspect and rotation). One table for the run-time checks
+# below, fit starts, result files and the CLI.
 VALUE_RANGES = {
     "eta": ETA,
     "sigma_a": NONNEGATIVE,
@@ -68,6 +69,9 @@ VALUE_RANGES = {
     "scale": POSITIVE,
     "eumelanin": NONNEGATIVE,
     "pheomelanin": NONNEGATIVE,
+    "aspect": POSITIVE,
+    "rotation": FINITE,
+    "rotation_deg": FINITE,
 }
 _FIELD_RULES = tuple((name, range_rule(VALUE_RANGES[name])) for name in FIELDS)
 

@@ -20,18 +20,14 @@ Two sources:
 - ``source="model"``: the far-field model itself (by default its high-accuracy
   ``azimuthal="reference"`` quadrature), averaged over the aperture by a polar Gauss rule.
 - ``source="reference"``: the independent 3D ray tracer :mod:`hairjax.reference`, so that a fit
-  is tested without the inverse crime. Rays from the light hit the fiber at stratified offsets
-  h; longitudinal roughness is a distribution of cuticle tilts, alpha + N(0, tilt_std) per ray
-  (the tracer tilts every interface of the ray by it); azimuthal roughness is a Gaussian
-  spread of the exit azimuth (a random rotation about the fiber axis, std
-  ``azimuthal_std``), which is not the model's logistic. Exit directions are histogrammed in
-  (sin theta, phi) - coordinates in which solid angle is uniform - and each detector reads the
-  histogram through its aperture (a top-hat in sin theta and the azimuthal spread in phi).
-  The tracer gives the density p(wo | wi) of exit directions for light from wi; by
-  reciprocity of the differential cross section the model's quantity is
-  p(wo | wi) cos(theta_i) / cos(theta_o). The Monte Carlo standard error of each value
-  (floored at the reading of one ray of throughput 0.1, so that empty bins are not exact)
-  is added in quadrature to the stated ``sigma``.
+  is tested without the inverse crime (:mod:`hairjax._tracer_data`): with the tracer's
+  "spreads" roughness (a distribution of cuticle tilts and a Gaussian azimuthal spread, not
+  the model's lobes; the Monte Carlo standard error of each value is added in quadrature to
+  the stated ``sigma``), or with the model's "lobes" on the traced smooth fiber.
+
+Both take a cross-section (:class:`hairjax.Circle` or :class:`hairjax.Ellipse`); a geometry
+with a ``rotation`` entry (the rig's rotation of the fiber per reading, radians) adds it to
+the section's rotation and to the Measurements.
 """
 
 from __future__ import annotations
@@ -42,22 +38,17 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._azimuthal import azimuthal_scale
 from ._bcsdf import REFERENCE_ORDER, REFERENCE_PANELS, bcsdf_far
-from ._longitudinal import longitudinal_variance
+from ._cross_section import Circle, Ellipse, check_cross_section
 from ._params import HairParams, validate_params
 from ._quadrature import disc_rule, offset_directions
+from ._tracer_data import ROUGHNESS, lobe_values, tracer_values
+from ._tracer_data import roughness_as_spreads as roughness_as_spreads
 from ._tuning import SIMULATE_NODE_EVALUATIONS
+from ._validate import nonnegative_number
 from .io import ANGLE_COLUMNS, Measurements, direction
 
 SOURCES = ("model", "reference")
-
-
-def _check_nonneg(x, name):
-    x = float(x)
-    if not (math.isfinite(x) and x >= 0.0):
-        raise ValueError(f"{name} must be finite and >= 0, got {x!r}")
-    return x
 
 
 def scan_geometry(
@@ -70,6 +61,7 @@ def scan_geometry(
     n_theta: int = 60,
     theta_o_max_deg: float = 80.0,
     exclude_deg: float = 5.0,
+    rotations_deg=None,
 ):
     """Light and detector angles (radians) of a goniophotometer measurement.
 
@@ -77,17 +69,28 @@ def scan_geometry(
     scan of ``n_phi`` detector azimuths (uniform over the circle) at each theta_o =
     -theta_i + offset for ``cone_offsets_deg``; if ``plane``, two incidence-plane scans of
     ``n_theta`` inclinations in [-theta_o_max, theta_o_max] at phi_o = phi_i and phi_i + 180.
-    Detector positions closer than ``exclude_deg`` to the light are dropped.
+    Detector positions closer than ``exclude_deg`` to the light are dropped. ``rotations_deg``:
+    a rig that turns the fiber about its axis repeats the whole set at each of these rotations
+    (then the dict has ``rotation``, radians).
 
     Returns a dict of (N,) arrays ``theta_i, phi_i, theta_o, phi_o`` and ``scan`` (an integer
     label per scan) and ``kind`` (0 azimuthal, 1 incidence plane).
     """
+    if rotations_deg is not None:
+        sets = [scan_geometry(theta_i_deg=theta_i_deg, phi_i_deg=phi_i_deg, cone_offsets_deg=cone_offsets_deg,
+                              n_phi=n_phi, plane=plane, n_theta=n_theta, theta_o_max_deg=theta_o_max_deg,
+                              exclude_deg=exclude_deg) for _ in np.atleast_1d(rotations_deg)]
+        for g, r in zip(sets, np.atleast_1d(rotations_deg)):
+            if not math.isfinite(float(r)):
+                raise ValueError(f"rotations_deg entries must be finite, got {r!r}")
+            g["rotation"] = np.full(g["theta_i"].shape, math.radians(float(r)))
+        return {k: np.concatenate([g[k] for g in sets]) for k in sets[0]}
     for name, n in (("n_phi", n_phi), ("n_theta", n_theta)):
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"{name} must be a Python int >= 1, got {n!r}")
     if not 0 < theta_o_max_deg < 90:
         raise ValueError(f"theta_o_max_deg must be in (0, 90), got {theta_o_max_deg!r}")
-    _check_nonneg(exclude_deg, "exclude_deg")
+    nonnegative_number(exclude_deg, "exclude_deg")
     thetas = [float(t) for t in np.atleast_1d(theta_i_deg)]
     for t in thetas:
         if not abs(t) < 90:
@@ -124,14 +127,25 @@ def scan_geometry(
 _far_jit = eqx.filter_jit(bcsdf_far)
 
 
-def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="quadrature", order=256):
-    """Clean model readings ``bcsdf_far(params, wo, wi)`` averaged over the aperture, (N, C).
+def _sample_section(cross_section, geometry, sl):
+    """The section of the samples ``sl``, with the rig's rotation added ((n, 1) rotations)."""
+    if isinstance(cross_section, Circle) or cross_section.random_orientation or "rotation" not in geometry:
+        return cross_section
+    rotation = cross_section.rotation + jnp.asarray(np.asarray(geometry["rotation"], dtype=float)[sl][:, None])
+    return Ellipse(cross_section.a, cross_section.b, rotation, orientations=cross_section.orientations)
+
+
+def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="quadrature", order=256,
+                 cross_section=Circle()):
+    """Clean model readings ``bcsdf_far(params, wo, wi, cross_section=)`` averaged over the aperture, (N, C).
 
     The default, 256 Gauss-Legendre nodes, agrees with ``azimuthal="reference"`` to ~1e-12
-    relative for beta_n >= 0.2 (tests/test_simulate.py) at a sixteenth of its cost.
+    relative for beta_n >= 0.2 (tests/test_simulate.py) at a sixteenth of its cost, for the
+    circle; an elliptical section converges more slowly in the order (docs/fitting.md §3).
     """
     params = validate_params(params)
-    r, psi, w = disc_rule(math.radians(_check_nonneg(aperture_deg, "aperture_deg")))
+    check_cross_section(cross_section)
+    r, psi, w = disc_rule(math.radians(nonnegative_number(aperture_deg, "aperture_deg")))
     dtype = jnp.result_type(params.eta, 1.0)
     ti, pi_ = np.asarray(geometry["theta_i"]), np.asarray(geometry["phi_i"])
     to, po = np.asarray(geometry["theta_o"]), np.asarray(geometry["phi_o"])
@@ -144,122 +158,10 @@ def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="q
         sl = np.arange(start, start + chunk) % n
         wo = offset_directions(to[sl], po[sl], r, psi)
         wi = np.broadcast_to(np.asarray(direction(ti[sl], pi_[sl]))[:, None, :], wo.shape)
-        f = _far_jit(params, jnp.asarray(wo, dtype), jnp.asarray(wi, dtype), azimuthal=azimuthal, order=order)
+        f = _far_jit(params, jnp.asarray(wo, dtype), jnp.asarray(wi, dtype), azimuthal=azimuthal, order=order,
+                     cross_section=_sample_section(cross_section, geometry, sl))
         out.append(np.einsum("nsc,s->nc", np.asarray(f, dtype=float), w)[: min(chunk, n - start)])
     return np.concatenate(out, axis=0)
-
-
-def roughness_as_spreads(params: HairParams):
-    """The tracer's spreads that stand in for the model's roughness (radians).
-
-    tilt std = sqrt(v_0) / 2 (the R lobe, shifted by twice the tilt, then has the R lobe's
-    width sqrt(v_0)); azimuthal std = pi s / sqrt(3) (the standard deviation of the logistic of
-    scale s). Approximate correspondences, not identities: fits of roughness to tracer data
-    are not expected to return the beta_m, beta_n put in.
-    """
-    tilt = 0.5 * float(np.sqrt(longitudinal_variance(float(params.beta_m))))
-    azim = math.pi * float(azimuthal_scale(float(params.beta_n))) / math.sqrt(3.0)
-    return tilt, azim
-
-
-def _wrapped_gaussian(x, std):
-    total = 0.0
-    for k in (-2, -1, 0, 1, 2):
-        y = x + 2.0 * np.pi * k
-        total = total + np.exp(-0.5 * (y / std) ** 2)
-    return total / (np.sqrt(2.0 * np.pi) * std)
-
-
-def tracer_values(
-    params: HairParams,
-    geometry,
-    *,
-    aperture_deg=0.5,
-    rays: int = 400_000,
-    p_max: int = 4,
-    tilt_std_deg=None,
-    azimuthal_std_deg=None,
-    seed=0,
-    sin_bins: int = 2000,
-    phi_bins: int = 720,
-    chunk: int = 200_000,
-):
-    """Readings from the 3D ray tracer :mod:`hairjax.reference` and their Monte Carlo std errors.
-
-    Returns (value (N, C), mc_std (N, C), info dict). See the module docstring for the
-    method. ``rays`` per light direction; paths p < ``p_max`` are traced (the energy of
-    longer paths is reported in ``info["dropped"]``, not spread).
-    """
-    from . import reference
-
-    if not isinstance(rays, int) or rays < 1000:
-        raise ValueError(f"rays must be a Python int >= 1000, got {rays!r}")
-    params = validate_params(params)
-    eta = float(params.eta)
-    sigma_a = np.asarray(params.sigma_a, dtype=float).reshape(-1)
-    tilt_default, azim_default = roughness_as_spreads(params)
-    tilt_std = tilt_default if tilt_std_deg is None else math.radians(_check_nonneg(tilt_std_deg, "tilt_std_deg"))
-    azim_std = azim_default if azimuthal_std_deg is None else math.radians(_check_nonneg(azimuthal_std_deg, "azimuthal_std_deg"))
-    a = math.radians(_check_nonneg(aperture_deg, "aperture_deg"))
-    if a == 0.0:
-        raise ValueError("aperture_deg must be > 0 for source='reference' (a histogram needs a bin)")
-    rng = np.random.default_rng(seed)
-    ti, pi_ = np.asarray(geometry["theta_i"]), np.asarray(geometry["phi_i"])
-    to, po = np.asarray(geometry["theta_o"]), np.asarray(geometry["phi_o"])
-    n, c = ti.shape[0], sigma_a.shape[0]
-    value, mc_std = np.zeros((n, c)), np.zeros((n, c))
-    s_edges = np.linspace(-1.0, 1.0, sin_bins + 1)
-    p_edges = np.linspace(-np.pi, np.pi, phi_bins + 1)
-    p_mid = 0.5 * (p_edges[1:] + p_edges[:-1])
-    dropped = []
-    lights = np.unique(np.stack([ti, pi_], -1), axis=0)
-    for t_l, p_l in lights:
-        hist = np.zeros((sin_bins, phi_bins, c))
-        hist2 = np.zeros((sin_bins, phi_bins, c))
-        w_l = np.array([np.sin(t_l), np.cos(t_l) * np.cos(p_l), np.cos(t_l) * np.sin(p_l)])
-        lost = 0.0
-        for start in range(0, rays, chunk):
-            m = min(chunk, rays - start)
-            # Stratified offsets across the fiber, one random tilt per ray.
-            h = -1.0 + 2.0 * (start + np.arange(m) + rng.uniform(size=m)) / rays
-            alpha = float(params.alpha) + tilt_std * rng.standard_normal(m)
-            res = reference.trace_all(np.tile(w_l, (m, 1)), h, eta, np.tile(sigma_a, (m, 1)), p_max, alpha=alpha, tol=1e-3)
-            lost += float(np.sum(res.residual + res.remaining + res.lost)) / c
-            for p in range(p_max):
-                d = res.direction[p]
-                thr = res.throughput[p]
-                ok = np.all(np.isfinite(d), axis=-1) & np.any(thr > 0, axis=-1)
-                d, thr = d[ok], thr[ok]
-                si = np.clip(np.searchsorted(s_edges, np.clip(d[:, 0], -1.0, 1.0), side="right") - 1, 0, sin_bins - 1)
-                ph = np.arctan2(d[:, 2], d[:, 1])
-                pj = np.clip(np.searchsorted(p_edges, ph, side="right") - 1, 0, phi_bins - 1)
-                flat = si * phi_bins + pj
-                for ch in range(c):
-                    hist[..., ch] += np.bincount(flat, thr[:, ch], sin_bins * phi_bins).reshape(sin_bins, phi_bins)
-                    hist2[..., ch] += np.bincount(flat, thr[:, ch] ** 2, sin_bins * phi_bins).reshape(sin_bins, phi_bins)
-        dropped.append(lost / rays)
-        sel = np.nonzero((ti == t_l) & (pi_ == p_l))[0]
-        # Aperture in sin(theta): overlap of each bin with [sin(t_o - a), sin(t_o + a)].
-        lo = np.sin(np.clip(to[sel] - a, -np.pi / 2, np.pi / 2))[:, None]
-        hi = np.sin(np.clip(to[sel] + a, -np.pi / 2, np.pi / 2))[:, None]
-        overlap = np.clip(np.minimum(hi, s_edges[None, 1:]) - np.maximum(lo, s_edges[None, :-1]), 0.0, None)
-        b = overlap / (s_edges[1] - s_edges[0]) / (hi - lo)  # per ray in bin: density weight in sin(theta)
-        # Azimuthal: roughness spread convolved with the aperture's width in phi (uniform, 2a / cos).
-        std = np.sqrt(azim_std**2 + (a / np.cos(to[sel])) ** 2 / 3.0)[:, None]
-        k = _wrapped_gaussian(p_mid[None, :] - po[sel][:, None], std)
-        # Separable read-out: (b @ hist) then the azimuthal kernel (BLAS, not a naive einsum).
-        est = np.einsum("djc,dj->dc", (b @ hist.reshape(sin_bins, -1)).reshape(-1, phi_bins, c), k) / rays
-        est2 = np.einsum("djc,dj->dc", ((b**2) @ hist2.reshape(sin_bins, -1)).reshape(-1, phi_bins, c), k**2) / rays
-        var = np.maximum(est2 - est**2, 0.0) / rays
-        # Where few or no rays landed the variance estimate is ~0, not the Poisson truth: floor
-        # it at the reading one ray of throughput 0.1 would give (a zero count's 1-sigma scale).
-        one_ray = 0.1 * np.max(b, axis=1) * np.max(k, axis=1) / rays
-        var = var + (one_ray**2)[:, None]
-        factor = (np.cos(t_l) / np.cos(to[sel]))[:, None]
-        value[sel] = est * factor
-        mc_std[sel] = np.sqrt(var) * factor
-    info = {"tilt_std": tilt_std, "azimuthal_std": azim_std, "dropped": float(np.max(dropped)), "rays": rays, "p_max": p_max}
-    return value, mc_std, info
 
 
 def add_noise(
@@ -283,9 +185,9 @@ def add_noise(
     state. Outliers: a fraction of readings multiplied by a factor uniform in
     ``outlier_factor``.
     """
-    rel = _check_nonneg(noise_relative, "noise_relative")
-    add = _check_nonneg(noise_additive, "noise_additive")
-    frac = _check_nonneg(outlier_fraction, "outlier_fraction")
+    rel = nonnegative_number(noise_relative, "noise_relative")
+    add = nonnegative_number(noise_additive, "noise_additive")
+    frac = nonnegative_number(outlier_fraction, "outlier_fraction")
     if frac > 1:
         raise ValueError(f"outlier_fraction must be in [0, 1], got {frac!r}")
     scale = float(scale)
@@ -293,6 +195,8 @@ def add_noise(
         raise ValueError(f"scale must be finite and > 0, got {scale!r}")
     if isinstance(clean, Measurements):
         geometry = {k: np.asarray(getattr(clean, k)) for k in ANGLE_COLUMNS}
+        if clean.rotation is not None:
+            geometry["rotation"] = np.asarray(clean.rotation)
         channels = clean.channels if channels is None else channels
         clean = np.asarray(clean.value, dtype=float)
     clean = np.asarray(clean, dtype=float)
@@ -315,7 +219,7 @@ def add_noise(
         )
     return Measurements(
         geometry["theta_i"], geometry["phi_i"], geometry["theta_o"], geometry["phi_o"],
-        scale * noisy, scale * sigma, channels=channels,
+        scale * noisy, scale * sigma, channels=channels, rotation=geometry.get("rotation"),
     )
 
 
@@ -334,9 +238,11 @@ def simulate(
     azimuthal: str = "quadrature",
     order: int = 256,
     rays: int = 400_000,
-    p_max: int = 4,
+    p_max: int | None = None,
     tilt_std_deg=None,
     azimuthal_std_deg=None,
+    cross_section=Circle(),
+    roughness: str = "spreads",
 ):
     """Synthetic goniophotometer measurements of a fiber (see the module docstring).
 
@@ -352,7 +258,14 @@ def simulate(
       seed: NumPy random seed (noise, and the tracer's rays).
       azimuthal, order: passed to :func:`hairjax.bcsdf_far` for ``source="model"``.
       rays, p_max, tilt_std_deg, azimuthal_std_deg: the tracer's settings
-        (:func:`tracer_values`) for ``source="reference"``.
+        (:func:`hairjax._tracer_data.tracer_values`) for ``source="reference"``; with
+        ``roughness="lobes"`` ``rays`` is the number of offsets per detector direction
+        (:func:`hairjax._tracer_data.lobe_values`; point detectors, ``aperture_deg`` must be 0)
+        and p_max the model's explicit lobes. Default p_max: 4 ("spreads"), 3 ("lobes").
+      cross_section: :class:`hairjax.Circle` (default) or :class:`hairjax.Ellipse` (a fixed
+        rotation, plus the geometry's ``rotation``; or the random orientation).
+      roughness: for ``source="reference"``, "spreads" (default) or "lobes" (the module
+        docstring of :mod:`hairjax._tracer_data`).
 
     Returns :class:`hairjax.io.Measurements` with ``sigma`` (the noise std, plus the tracer's
     Monte Carlo error in quadrature).
@@ -360,16 +273,25 @@ def simulate(
     params = HairParams() if params is None else params
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+    if roughness not in ROUGHNESS:
+        raise ValueError(f"roughness must be one of {ROUGHNESS}, got {roughness!r}")
+    check_cross_section(cross_section)
     geometry = scan_geometry() if geometry is None else geometry
     if channels is None and params.num_channels == 3:
         channels = ("r", "g", "b")
     extra = None
     if source == "model":
-        clean = model_values(params, geometry, aperture_deg=aperture_deg, azimuthal=azimuthal, order=order)
+        clean = model_values(params, geometry, aperture_deg=aperture_deg, azimuthal=azimuthal, order=order,
+                             cross_section=cross_section)
+    elif roughness == "lobes":
+        p_max = 3 if p_max is None else p_max
+        if aperture_deg != 0:
+            raise ValueError("roughness='lobes' reads point detectors: aperture_deg must be 0")
+        clean = lobe_values(params, geometry, rays=rays, p_max=p_max, cross_section=cross_section)
     else:
         clean, extra, _ = tracer_values(
-            params, geometry, aperture_deg=aperture_deg, rays=rays, p_max=p_max,
-            tilt_std_deg=tilt_std_deg, azimuthal_std_deg=azimuthal_std_deg, seed=seed,
+            params, geometry, aperture_deg=aperture_deg, rays=rays, p_max=4 if p_max is None else p_max,
+            tilt_std_deg=tilt_std_deg, azimuthal_std_deg=azimuthal_std_deg, seed=seed, cross_section=cross_section,
         )
     return add_noise(
         clean, noise_relative=noise_relative, noise_additive=noise_additive, scale=scale,

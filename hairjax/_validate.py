@@ -22,6 +22,7 @@ Static options (ints, names) are checked at trace time by :func:`int_option` and
 """
 
 import functools
+import math
 import threading
 from typing import Callable, NamedTuple
 
@@ -65,6 +66,14 @@ def int_option(name, value, lo):
     if not isinstance(value, int) or isinstance(value, bool) or value < lo:
         raise ValueError(f"{name} must be a Python int >= {lo}, got {value!r}")
     return value
+
+
+def nonnegative_number(value, name):
+    """A finite number >= 0 given by the user (as a float), or ValueError naming it."""
+    x = float(value)
+    if not (math.isfinite(x) and x >= 0.0):
+        raise ValueError(f"{name} must be finite and >= 0, got {x!r}")
+    return x
 
 
 def choice_option(name, value, choices):

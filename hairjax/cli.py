@@ -1,7 +1,8 @@
 """The ``hairjax`` command: fit, simulate, export, demo (``docs/fitting.md``).
 
     hairjax fit DATA.csv --out RESULT.json [--free eta,sigma_a,...] [--init INIT.json|k=v,...] [--plot FIG.png]
-    hairjax simulate --out DATA.csv [--source model|reference] [--eta 1.55 ...]
+                     [--cross-section circle|ellipse|random]
+    hairjax simulate --out DATA.csv [--source model|reference] [--eta 1.55 ...] [--aspect 0.7 --rotation-deg 30]
     hairjax export RESULT.json --to pbrt|mitsuba|blender [--out FILE]
     hairjax demo [--plot FIG.png]
 
@@ -195,12 +196,16 @@ def cmd_fit(args, progress):
     progress.say(f"read {args.data}: {data.num_samples} samples, channels {', '.join(data.channels)}"
                  + ("" if data.sigma is not None else " (no sigma columns)"))
     init = _parse_init(args.init)
+    if isinstance(init, dict) and args.init is not None and os.path.exists(args.init):
+        # A previous result's shape starts a fit of the same kind only.
+        keep = {"circle": (), "ellipse": ("aspect", "rotation_deg"), "random": ("aspect",)}[args.cross_section]
+        init = {k: v for k, v in init.items() if k not in ("aspect", "rotation_deg") or k in keep}
     wavelengths = None if args.wavelengths is None else _floats(args.wavelengths, "--wavelengths")
     with progress.stage("fitting (the first run of a configuration also compiles it)"):
         result = fit(
             data, init, free=args.free, solver=args.solver, loss=args.loss, loss_scale=args.loss_scale,
             absorption=args.absorption, wavelengths=wavelengths, order=args.order, starts=args.starts,
-            max_steps=args.max_steps, aperture_deg=args.aperture,
+            max_steps=args.max_steps, aperture_deg=args.aperture, cross_section=args.cross_section,
         )
     io.write_result(args.out, result.to_dict())
     progress.say(f"wrote {args.out}")
@@ -239,32 +244,63 @@ def _params_from_args(args):
     return HairParams.from_degrees(eta=args.eta, sigma_a=sigma_a, beta_m=args.beta_m, beta_n=args.beta_n, alpha_deg=args.alpha_deg)
 
 
+def _section_from_args(args):
+    """The simulated fiber's section: the equal-area ellipse of --aspect (b / a) at --rotation-deg,
+    or in the random orientation, or the circle."""
+    from ._cross_section import Circle, Ellipse
+
+    if args.aspect is None:
+        if args.rotation_deg is not None or args.random_orientation:
+            raise InputError("--rotation-deg and --random-orientation need --aspect")
+        return Circle()
+    if not (math.isfinite(args.aspect) and args.aspect > 0):
+        raise InputError(f"--aspect must be finite and > 0, got {args.aspect!r}")
+    if args.random_orientation and args.rotation_deg is not None:
+        raise InputError("give either --rotation-deg or --random-orientation, not both")
+    if args.rotation_deg is not None and not math.isfinite(args.rotation_deg):
+        raise InputError(f"--rotation-deg must be finite, got {args.rotation_deg!r}")
+    rotation = None if args.random_orientation else math.radians(args.rotation_deg or 0.0)
+    return Ellipse(args.aspect**-0.5, args.aspect**0.5, rotation)
+
+
 def cmd_simulate(args, progress):
     from . import io
     from ._simulate import scan_geometry, simulate
 
     _check_out_dir(args.out, "--out")
     params = _params_from_args(args)
+    section = _section_from_args(args)
+    aperture = args.aperture if args.aperture is not None else (0.0 if args.roughness == "lobes" else 0.5)
     try:
         geometry = scan_geometry(
             theta_i_deg=_floats(args.theta_i, "--theta-i"), cone_offsets_deg=_floats(args.cone_offsets, "--cone-offsets"),
             n_phi=args.n_phi, plane=not args.no_plane, n_theta=args.n_theta,
+            rotations_deg=None if args.rotations is None else _floats(args.rotations, "--rotations"),
         )
     except ValueError as e:
         raise InputError(str(e)) from None
     label = "tracing rays through the 3D fiber (hairjax.reference)" if args.source == "reference" else "evaluating the model"
     with progress.stage(f"{label} for {geometry['theta_i'].size} readings"):
-        data = simulate(
-            params, geometry, source=args.source, scale=args.scale, noise_relative=args.noise,
-            noise_additive=args.noise_additive, outlier_fraction=args.outliers, aperture_deg=args.aperture,
-            seed=args.seed, rays=args.rays,
-        )
+        try:
+            data = simulate(
+                params, geometry, source=args.source, scale=args.scale, noise_relative=args.noise,
+                noise_additive=args.noise_additive, outlier_fraction=args.outliers, aperture_deg=aperture,
+                seed=args.seed, rays=args.rays or (2048 if args.roughness == "lobes" else 400_000),
+                cross_section=section, roughness=args.roughness,
+            )
+        except ValueError as e:
+            raise InputError(str(e)) from None
     truth = {"eta": float(params.eta), "sigma_a": [float(x) for x in params.sigma_a], "beta_m": float(params.beta_m),
              "beta_n": float(params.beta_n), "alpha_deg": args.alpha_deg, "scale": args.scale}
+    if args.aspect is not None:
+        truth["cross_section"] = "random" if args.random_orientation else "ellipse"
+        truth["aspect"] = args.aspect
+        if not args.random_orientation:
+            truth["rotation_deg"] = args.rotation_deg or 0.0
     comments = [
         "hairjax simulate: synthetic goniophotometer readings (docs/fitting.md)",
-        f"source={args.source} noise_relative={args.noise} noise_additive={args.noise_additive} "
-        f"outliers={args.outliers} aperture_deg={args.aperture} seed={args.seed}",
+        f"source={args.source} roughness={args.roughness} noise_relative={args.noise} "
+        f"noise_additive={args.noise_additive} outliers={args.outliers} aperture_deg={aperture} seed={args.seed}",
         "truth: " + json.dumps(truth),
     ]
     io.write_measurements(args.out, data, comments=comments)
@@ -273,12 +309,18 @@ def cmd_simulate(args, progress):
 
 
 def cmd_export(args, progress):
+    import warnings
+
     from . import io
     from .export import export
 
     result = io.read_result(args.result)
     wavelengths = None if args.wavelengths is None else _floats(args.wavelengths, "--wavelengths")
-    text = export(result, args.to, wavelengths=wavelengths)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        text = export(result, args.to, wavelengths=wavelengths)
+    for w in caught:  # what the renderer cannot take (e.g. an elliptical section), on stderr
+        print(f"hairjax export: warning: {w.message}", file=sys.stderr)
     if args.out:
         _check_out_dir(args.out, "--out")
         io.atomic_write(args.out, text)
@@ -353,6 +395,9 @@ def build_parser():
     f.add_argument("--starts", type=int, default=3, help="solver starts (default 3)")
     f.add_argument("--max-steps", type=int, default=256)
     f.add_argument("--aperture", type=float, default=0.0, help="detector aperture radius to model, degrees (default 0)")
+    f.add_argument("--cross-section", default="circle", choices=("circle", "ellipse", "random"),
+                   help="the fiber's section: circle (default), ellipse (fits aspect and the mounting rotation; "
+                   "a rotation_deg column adds to it) or random (fits the aspect of a randomly oriented ellipse)")
     f.add_argument("--strict", action="store_true", help="exit with status 3 if the fit is not trustworthy")
     f.set_defaults(func=cmd_fit)
 
@@ -370,14 +415,24 @@ def build_parser():
     s.add_argument("--noise", type=float, default=0.01, help="relative noise std (default 0.01)")
     s.add_argument("--noise-additive", type=float, default=0.0, help="additive noise std as a fraction of the channel peak")
     s.add_argument("--outliers", type=float, default=0.0, help="fraction of readings multiplied by 2..5")
-    s.add_argument("--aperture", type=float, default=0.5, help="detector aperture radius, degrees (default 0.5)")
+    s.add_argument("--aperture", type=float, default=None,
+                   help="detector aperture radius, degrees (default 0.5; 0 with --roughness lobes)")
+    s.add_argument("--aspect", type=float, default=None, help="an elliptical fiber: b / a of the equal-area ellipse")
+    s.add_argument("--rotation-deg", type=float, default=None, help="its rotation about the axis, degrees (default 0)")
+    s.add_argument("--random-orientation", action="store_true", help="the ellipse in the random orientation")
+    s.add_argument("--rotations", default=None, help="rig rotations of the fiber, degrees: the scans repeated at each "
+                   "(written as a rotation_deg column)")
+    s.add_argument("--roughness", default="spreads", choices=("spreads", "lobes"),
+                   help="--source reference: tilt and azimuthal spreads (default), or the model's lobes on the traced "
+                   "smooth fiber")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--theta-i", default="-40,-20,0,20,40", help="light inclinations, degrees")
     s.add_argument("--cone-offsets", default="0,-10,10", help="azimuthal scans at theta_o = -theta_i + offset, degrees")
     s.add_argument("--n-phi", type=int, default=90)
     s.add_argument("--n-theta", type=int, default=60)
     s.add_argument("--no-plane", action="store_true", help="no incidence-plane scans")
-    s.add_argument("--rays", type=int, default=400_000, help="rays per light direction for --source reference")
+    s.add_argument("--rays", type=int, default=None, help="--source reference: rays per light direction (default "
+                   "400000), or per detector direction with --roughness lobes (default 2048)")
     s.set_defaults(func=cmd_simulate)
 
     e = sub.add_parser("export", help="renderer input from RESULT.json")

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import numpy as np
 
@@ -72,6 +73,19 @@ def _values(source):
     raise TypeError(f"expected HairParams, FitResult or a result dict, got {type(source).__name__}")
 
 
+def _warn_circle_only(source, renderer):
+    """A Python warning when the result's section is not the circle: ``renderer`` takes circles only."""
+    from ._fit import FitResult
+
+    kind = source.cross_section if isinstance(source, FitResult) else (
+        source.get("cross_section", "circle") if isinstance(source, dict) else "circle")
+    if kind != "circle":
+        warnings.warn(
+            f"the fitted cross-section ({kind}) is dropped: {renderer}'s hair model is circle-only; the export is the "
+            "circle of equal area (sigma_a per its radius), which renders the elliptical fiber's lobes only "
+            "approximately", UserWarning, stacklevel=3)
+
+
 def _wavelengths(sigma_a, channels, wavelengths):
     if wavelengths is not None:
         wl = [float(w) for w in wavelengths]
@@ -96,7 +110,10 @@ def _fmt(x):
 
 
 def to_pbrt(source, *, wavelengths=None):
-    """A pbrt-v4 ``Material "hair"`` line (RGB, or a piecewise-linear spectrum over ``wavelengths``)."""
+    """A pbrt-v4 ``Material "hair"`` line (RGB, or a piecewise-linear spectrum over ``wavelengths``).
+
+    An elliptical section is dropped, with a warning (pbrt's hair is circle-only)."""
+    _warn_circle_only(source, "pbrt-v4")
     eta, sigma_a, beta_m, beta_n, alpha_deg, channels = _values(source)
     wl = _wavelengths(sigma_a, channels, wavelengths)
     if wl is None:
@@ -111,7 +128,10 @@ def to_pbrt(source, *, wavelengths=None):
 
 
 def to_mitsuba(source, *, wavelengths=None):
-    """A Mitsuba 3 ``hair`` BSDF dictionary for ``mi.load_dict`` (``ext_ior`` = 1, tilt in degrees)."""
+    """A Mitsuba 3 ``hair`` BSDF dictionary for ``mi.load_dict`` (``ext_ior`` = 1, tilt in degrees).
+
+    An elliptical section is dropped, with a warning (Mitsuba's hair is circle-only)."""
+    _warn_circle_only(source, "Mitsuba 3")
     eta, sigma_a, beta_m, beta_n, alpha_deg, channels = _values(source)
     wl = _wavelengths(sigma_a, channels, wavelengths)
     if wl is None:

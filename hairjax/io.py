@@ -2,13 +2,15 @@
 
 Measurement files are CSV with a header line (lines starting with ``#`` are comments):
 
-    theta_i, phi_i, theta_o, phi_o, value_<ch>..., [sigma_<ch>...]
+    theta_i, phi_i, theta_o, phi_o, [rotation_deg,] value_<ch>..., [sigma_<ch>...]
 
 angles in degrees in the library's frame (x along the fiber; sin(theta) = w.x,
 phi = atan2(w.z, w.y)); ``i`` is the light direction, ``o`` the detector direction, both
 pointing away from the fiber. Each channel ``<ch>`` has a ``value_<ch>`` column and, if any
 ``sigma_<ch>`` column is present, a ``sigma_<ch>`` column (the standard deviation of that
-value, > 0). The model of a value is ``scale * bcsdf_far(params, wo, wi)[channel]``.
+value, > 0). The optional ``rotation_deg`` column is the rig's rotation of the fiber about its
+axis for that row, from y toward z (added to the fitted mounting rotation of an elliptical
+section). The model of a value is ``scale * bcsdf_far(params, wo, wi)[channel]``.
 
 Every problem in a file is reported with its line number and column, all of them at once
 (up to :data:`MAX_REPORTED`), as a :class:`MeasurementFileError`; nothing is guessed or
@@ -33,6 +35,8 @@ import numpy as np
 from ._params import value_problems
 
 ANGLE_COLUMNS = ("theta_i", "phi_i", "theta_o", "phi_o")
+# The optional per-row rotation of the fiber about its axis (degrees, from y toward z).
+ROTATION_COLUMN = "rotation_deg"
 MAX_REPORTED = 20
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
@@ -67,6 +71,9 @@ class Measurements(eqx.Module):
       value: measured values, shape (N, C).
       sigma: their standard deviations, shape (N, C), or None when unknown.
       channels: the C channel names (static), e.g. ("r", "g", "b").
+      rotation: the rig's rotation of the fiber about its axis per row, radians, shape (N,),
+        or None (no rotation stage). It turns the cross-section from y toward z; an elliptical
+        section's rotation for the row is the fitted mounting rotation plus it.
     """
 
     theta_i: jnp.ndarray
@@ -75,9 +82,10 @@ class Measurements(eqx.Module):
     phi_o: jnp.ndarray
     value: jnp.ndarray
     sigma: jnp.ndarray | None
+    rotation: jnp.ndarray | None
     channels: tuple = eqx.field(static=True)
 
-    def __init__(self, theta_i, phi_i, theta_o, phi_o, value, sigma=None, *, channels=None):
+    def __init__(self, theta_i, phi_i, theta_o, phi_o, value, sigma=None, *, channels=None, rotation=None):
         self.theta_i = jnp.asarray(theta_i)
         self.phi_i = jnp.asarray(phi_i)
         self.theta_o = jnp.asarray(theta_o)
@@ -87,6 +95,7 @@ class Measurements(eqx.Module):
             value = value[..., None]
         self.value = value
         self.sigma = None if sigma is None else jnp.broadcast_to(jnp.asarray(sigma), value.shape)
+        self.rotation = None if rotation is None else jnp.broadcast_to(jnp.asarray(rotation), self.theta_i.shape)
         n = self.theta_i.shape
         for name in ("phi_i", "theta_o", "phi_o"):
             if getattr(self, name).shape != n:
@@ -101,10 +110,11 @@ class Measurements(eqx.Module):
         self.channels = channels
 
     @classmethod
-    def from_degrees(cls, theta_i, phi_i, theta_o, phi_o, value, sigma=None, *, channels=None):
+    def from_degrees(cls, theta_i, phi_i, theta_o, phi_o, value, sigma=None, *, channels=None, rotation_deg=None):
         """Construct from angles in degrees, as the CSV files hold them."""
         r = lambda x: np.deg2rad(np.asarray(x, dtype=float))  # noqa: E731
-        return cls(r(theta_i), r(phi_i), r(theta_o), r(phi_o), value, sigma, channels=channels)
+        rotation = None if rotation_deg is None else r(rotation_deg)
+        return cls(r(theta_i), r(phi_i), r(theta_o), r(phi_o), value, sigma, channels=channels, rotation=rotation)
 
     @property
     def wi(self):
@@ -129,7 +139,8 @@ class Measurements(eqx.Module):
         index = np.asarray(index)
         t = lambda x: None if x is None else x[index]  # noqa: E731
         return Measurements(
-            t(self.theta_i), t(self.phi_i), t(self.theta_o), t(self.phi_o), t(self.value), t(self.sigma), channels=self.channels
+            t(self.theta_i), t(self.phi_i), t(self.theta_o), t(self.phi_o), t(self.value), t(self.sigma),
+            channels=self.channels, rotation=t(self.rotation),
         )
 
 
@@ -140,6 +151,8 @@ def stack(datasets):
         raise ValueError("stack needs at least one Measurements")
     first = datasets[0]
     for k, d in enumerate(datasets[1:], 1):
+        if (d.rotation is None) != (first.rotation is None):
+            raise ValueError(f"datasets[{k}] and datasets[0] differ in having a per-row rotation")
         if d.channels != first.channels or d.value.shape != first.value.shape or (d.sigma is None) != (first.sigma is None):
             raise ValueError(
                 f"datasets[{k}] has channels {d.channels}, value shape {d.value.shape}, "
@@ -150,6 +163,7 @@ def stack(datasets):
     return Measurements(
         arrays("theta_i"), arrays("phi_i"), arrays("theta_o"), arrays("phi_o"), arrays("value"),
         None if first.sigma is None else arrays("sigma"), channels=first.channels,
+        rotation=None if first.rotation is None else arrays("rotation"),
     )
 
 
@@ -174,7 +188,7 @@ def _parse_header(fields, where):
             problems.append(f"{where}: required column '{a}' is missing")
     value_idx, sigma_idx, channels = {}, {}, []
     for col, name in enumerate(names, 1):
-        if name in ANGLE_COLUMNS:
+        if name in ANGLE_COLUMNS or name == ROTATION_COLUMN:
             continue
         for prefix, table in (("value_", value_idx), ("sigma_", sigma_idx)):
             if name.startswith(prefix):
@@ -188,7 +202,8 @@ def _parse_header(fields, where):
                 break
         else:
             problems.append(
-                f"{where}: column {col} '{name}' is not one of {', '.join(ANGLE_COLUMNS)}, value_<channel>, sigma_<channel>"
+                f"{where}: column {col} '{name}' is not one of {', '.join(ANGLE_COLUMNS)}, {ROTATION_COLUMN}, "
+                "value_<channel>, sigma_<channel>"
             )
     if not value_idx:
         problems.append(f"{where}: no value_<channel> column (e.g. value_r, value_g, value_b)")
@@ -260,7 +275,9 @@ def parse_measurements(text, *, source="<string>"):
     value = data[:, [value_idx[ch] for ch in channels]]
     sigma = data[:, [sigma_idx[ch] for ch in channels]] if sigma_idx else None
     a = {k: data[:, i] for k, i in angle_idx.items()}
-    return Measurements.from_degrees(a["theta_i"], a["phi_i"], a["theta_o"], a["phi_o"], value, sigma, channels=channels)
+    rotation = data[:, names.index(ROTATION_COLUMN)] if ROTATION_COLUMN in names else None
+    return Measurements.from_degrees(a["theta_i"], a["phi_i"], a["theta_o"], a["phi_o"], value, sigma, channels=channels,
+                                     rotation_deg=rotation)
 
 
 def read_measurements(path):
@@ -279,8 +296,9 @@ def format_measurements(data: Measurements, *, comments=()):
     """CSV text of ``data`` (angles in degrees, values with 17 significant digits)."""
     if data.value.ndim != 2:
         raise ValueError(f"format_measurements takes one data set (value of shape (N, C)), got {data.value.shape}")
-    cols = list(ANGLE_COLUMNS) + [f"value_{c}" for c in data.channels]
-    parts = [np.rad2deg(np.asarray(getattr(data, a), dtype=float))[:, None] for a in ANGLE_COLUMNS]
+    angles = ANGLE_COLUMNS if data.rotation is None else ANGLE_COLUMNS + ("rotation",)
+    cols = list(ANGLE_COLUMNS) + ([] if data.rotation is None else [ROTATION_COLUMN]) + [f"value_{c}" for c in data.channels]
+    parts = [np.rad2deg(np.asarray(getattr(data, a), dtype=float))[:, None] for a in angles]
     parts.append(np.asarray(data.value, dtype=float))
     if data.sigma is not None:
         cols += [f"sigma_{c}" for c in data.channels]
@@ -324,8 +342,13 @@ def write_measurements(path, data: Measurements, *, comments=()):
 
 RESULT_PARAM_KEYS = ("eta", "sigma_a", "beta_m", "beta_n", "alpha_deg", "scale")
 RESULT_MELANIN_KEYS = ("eumelanin", "pheomelanin")
+# The cross-section of a result ("cross_section" at the top level; absent = "circle") and the
+# params keys each kind carries: the equal-area ellipse's aspect (minor / major) and the
+# major axis's mounting rotation (docs/fitting.md §4).
+SECTION_KINDS = ("circle", "ellipse", "random")
+RESULT_SHAPE_KEYS = {"circle": (), "ellipse": ("aspect", "rotation_deg"), "random": ("aspect",)}
 # The values a fit start may take from a result's params block (hairjax fit --init RESULT.json).
-START_KEYS = RESULT_PARAM_KEYS + RESULT_MELANIN_KEYS
+START_KEYS = RESULT_PARAM_KEYS + RESULT_MELANIN_KEYS + ("aspect", "rotation_deg")
 
 
 def write_result(path, result: dict):
@@ -357,7 +380,10 @@ def check_result(result, *, source="<result>"):
         raise MeasurementFileError(source, ["expected a JSON object with a 'params' object"])
     p = result["params"]
     ok = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)  # noqa: E731
-    for key in RESULT_PARAM_KEYS:
+    kind = result.get("cross_section", "circle")
+    if kind not in SECTION_KINDS:
+        raise MeasurementFileError(source, [f"cross_section must be one of {', '.join(SECTION_KINDS)}, got {kind!r}"])
+    for key in RESULT_PARAM_KEYS + RESULT_SHAPE_KEYS[kind]:
         if key not in p:
             problems.append(f"params.{key} is missing")
             continue
@@ -383,7 +409,22 @@ def result_params(result, *, source="<result>"):
     p = check_result(result, source=source)["params"]
     out = {k: [float(v) for v in p[k]] if k == "sigma_a" else float(p[k]) for k in RESULT_PARAM_KEYS}
     out.update({k: float(p[k]) for k in RESULT_MELANIN_KEYS if k in p})
+    out.update({k: float(p[k]) for k in RESULT_SHAPE_KEYS[result.get("cross_section", "circle")]})
     return out
+
+
+def section_from_result(result, *, source="<result>"):
+    """The cross-section of a result dict: :class:`hairjax.Circle`, or the equal-area
+    :class:`hairjax.Ellipse` ``(k ** -0.5, k ** 0.5, rotation)`` of aspect k (rotation None for
+    the random orientation)."""
+    from ._cross_section import Circle, Ellipse
+
+    p = result_params(result, source=source)
+    kind = result.get("cross_section", "circle")
+    if kind == "circle":
+        return Circle()
+    k = p["aspect"]
+    return Ellipse(k**-0.5, k**0.5, math.radians(p["rotation_deg"]) if kind == "ellipse" else None)
 
 
 def params_from_result(result):

@@ -15,7 +15,12 @@ and prints the final costs (they must agree) and the ratios scipy / hairjax (war
 start). Target (issue 5): a warm fit under 1 s for 5,000 samples and >= 10x faster than
 scipy with finite differences.
 
-    python experiments/benchmarks/bench_fit.py [--sizes 1000,2000,5000,10000,20000] [--repeats 3]
+``--shapes SIZES`` also times fits of an elliptical fiber (the equal-area ellipse of aspect
+0.7 at 30 degrees, model data at 1024 nodes): ``cross_section="ellipse"`` with no initial
+guess and from a start, at orders 64 and 256, and ``cross_section="random"`` (data of the
+randomly oriented ellipse) from a start at order 64.
+
+    python experiments/benchmarks/bench_fit.py [--sizes 1000,2000,5000,10000,20000] [--repeats 3] [--shapes 1000]
 
 Absolute times on a shared machine drift; compare the ratios taken in one process.
 """
@@ -54,12 +59,40 @@ def timed(f, repeats):
     return out, statistics.median(ts)
 
 
+def bench_shapes(sizes, repeats):
+    """Warm and cold times of elliptical fits (no init / from a start) and of the random orientation."""
+    k = 0.7
+    fixed = hairjax.Ellipse(k**-0.5, k**0.5, math.radians(30.0))
+    random = hairjax.Ellipse(k**-0.5, k**0.5, None, orientations=64)
+    start = {**START, "aspect": 0.75, "rotation_deg": 33.0}
+    print(f"\n{'section':>8} {'samples':>8} {'order':>6} {'init':>6} {'cold s':>8} {'warm s':>8} {'steps':>6} "
+          f"{'eta':>8} {'aspect':>7} {'rot deg':>8} {'chi2/dof':>9}")
+    for n in sizes:
+        g = geometry_for(n)
+        for name, section in (("ellipse", fixed), ("random", random)):
+            data = hairjax.simulate(TRUTH, g, scale=2.0, noise_relative=0.01, aperture_deg=0.0, seed=1, order=1024,
+                                    cross_section=section)
+            random_start = {key: v for key, v in start.items() if key != "rotation_deg"}
+            runs = [(64, None), (64, start), (256, start)] if name == "ellipse" else [(64, random_start)]
+            for order, init in runs:
+                kw = dict(cross_section=name, order=order, **({} if init is None else {"starts": 1}))
+                t = time.perf_counter()
+                hairjax.fit(data, init, **kw)
+                t_cold = time.perf_counter() - t
+                r, t_warm = timed(lambda: hairjax.fit(data, init, **kw), repeats)
+                rot = float("nan") if r.rotation is None else math.degrees(r.rotation)
+                print(f"{name:>8} {data.num_samples:>8d} {order:>6d} {'none' if init is None else 'start':>6} {t_cold:>8.2f} "
+                      f"{t_warm:>8.3f} {r.steps:>6d} {float(r.params.eta):>8.4f} {r.aspect:>7.4f} {rot:>8.2f} "
+                      f"{r.chi2_per_dof:>9.3g}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="1000,2000,5000,10000,20000")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--shapes", default="", help="sizes of the elliptical-fiber timings (default: none)")
     args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",")]
+    sizes = [int(s) for s in args.sizes.split(",") if s]
     print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
     head = (f"{'samples':>8} {'cold s':>8} {'warm s':>8} {'start s':>8} {'scipyFD s':>10} {'scipyJAX s':>10} "
             f"{'FD/hj':>7} {'JAX/hj':>7} {'nfev FD':>8} {'cost hj':>12} {'cost FD':>12} {'cost JAX':>12}")
@@ -89,6 +122,8 @@ def main():
             print(f"    note: no-init fit cost {warm.cost:.9g} vs from-start {start_fit.cost:.9g}")
     print("\ncold: first hairjax.fit call in the process (tracing + compilation + run); warm: median of "
           f"{args.repeats}; start: from the same start as scipy, starts=1; ratios are scipy time / 'start' time.")
+    if args.shapes:
+        bench_shapes([int(s) for s in args.shapes.split(",")], args.repeats)
 
 
 if __name__ == "__main__":

@@ -13,12 +13,13 @@ import numpy as np
 import optimistix as optx
 
 from .._azimuthal import DETECTORS
+from .._cross_section import ORIENTATIONS
 from .._longitudinal import LONGITUDINAL
 from .._params import FIELDS, HairParams, value_problems
 from .._validate import choice_option, int_option
 from ._core import FitSettings, fit_core_batch, fit_core_jit
-from ._layout import FitProblem, _layout, fit_problem, stack_problems
-from ._parameters import MELANIN, MELANIN_PARAMETERS, PARAMETERS, parameter_vector
+from ._layout import FitProblem, _layout, fit_problem, row_keys, stack_problems
+from ._parameters import MELANIN, SECTIONS, SHAPE_PARAMETERS, parameter_names, parameter_vector
 from ._result import FitResult, result_from_core
 from ._solve import LOSSES, SOLVERS, ModelOptions, full_z, linear_scale, residual, solve
 
@@ -32,17 +33,18 @@ def _parse_init(init, spec):
         d["scale"] = init.scale
         if init.melanin is not None:
             d.update(init.melanin)
+        d.update({k: v for k, v in (("aspect", init.aspect), ("rotation", init.rotation)) if v is not None})
         return {k: np.asarray(v) for k, v in d.items()}
     if isinstance(init, HairParams):
         return {k: np.asarray(getattr(init, k)) for k in FIELDS}
     if isinstance(init, dict):
-        allowed = set(PARAMETERS) | {"alpha_deg", *MELANIN}
+        allowed = set(parameter_names("sigma_a", "ellipse")) | {"alpha_deg", "rotation_deg", *MELANIN}
         out = {}
         for k, v in init.items():
             if k not in allowed:
                 raise ValueError(f"init has unknown key {k!r}; allowed: {sorted(allowed)}")
-            if k == "alpha_deg":
-                out["alpha"] = np.deg2rad(np.asarray(v, dtype=float))
+            if k in ("alpha_deg", "rotation_deg"):
+                out[k[:-4]] = np.deg2rad(np.asarray(v, dtype=float))
             else:
                 out[k] = np.asarray(v, dtype=float)
         return out
@@ -72,29 +74,50 @@ def _check_options(solver, loss, loss_scale, order, p_max, longitudinal, detecto
             raise ValueError(f"{name} must be a number > 0, got {v!r}")
 
 
+def orientations_for(order):
+    """The random orientation's rule over the rotation in a fit of ``order`` nodes over h:
+    max(16, order / 4) orientations, so that ``order`` is the one accuracy knob."""
+    return max(ORIENTATIONS, order // 4)
+
+
+def _check_section(problem: FitProblem, cross_section):
+    choice_option("cross_section", cross_section, SECTIONS)
+    if cross_section == "ellipse" and not problem.by_azimuth:
+        raise ValueError("cross_section='ellipse' needs rows keyed by the detector's azimuth: build the problem with "
+                         "fit_problem(data, cross_section='ellipse')")
+
+
 def _prepare(problem_channels, dtype, init, *, free, solver, loss, loss_scale, absorption, wavelengths, order, p_max,
-             longitudinal, detector, starts, screen_samples, screen_order, max_steps, rtol, atol):
+             longitudinal, detector, starts, screen_samples, screen_order, max_steps, rtol, atol, cross_section):
     _check_options(solver, loss, loss_scale, order, p_max, longitudinal, detector, starts, max_steps, rtol, atol)
     c = len(problem_channels)
-    names = MELANIN_PARAMETERS if absorption == "melanin" else PARAMETERS
+    choice_option("cross_section", cross_section, SECTIONS)
+    names = parameter_names(absorption, cross_section)
     spec = parameter_vector(c, free=names if free is None else free, absorption=absorption,
-                      wavelengths=None if wavelengths is None else tuple(float(w) for w in wavelengths))
+                            wavelengths=None if wavelengths is None else tuple(float(w) for w in wavelengths),
+                            section=cross_section)
     start = _parse_init(init, spec)
     _check_init_values(start)
     if "sigma_a" in start and absorption == "sigma_a" and np.size(start["sigma_a"]) not in (1, c):
         raise ValueError(f"init sigma_a must have 1 or {c} channels, got {np.size(start['sigma_a'])}")
     for name in names:
-        if name not in spec.free and name not in start and name != "scale":
+        if name not in spec.free and name not in start and name not in ("scale", "rotation"):
             raise ValueError(f"parameter {name!r} is fixed (not in free) but init gives no value for it")
     use_init = init is not None
     default = {"eta": 1.55, "sigma_a": np.full(c, 0.5), "beta_m": 0.3, "beta_n": 0.3, "alpha": math.radians(2.0),
-               "scale": 1.0, "eumelanin": 1.3, "pheomelanin": 0.1}
+               "scale": 1.0, "eumelanin": 1.3, "pheomelanin": 0.1, "aspect": 1.0, "rotation": 0.0}
+    unused = sorted(set(start) & {"aspect", "rotation"} - set(SHAPE_PARAMETERS[cross_section]))
+    if unused:
+        raise ValueError(f"init gives {', '.join(unused)}, which cross_section={cross_section!r} does not have")
     full = {**default, **start}
     z_start = spec.from_physical(full, dtype)
     init_scale = "scale" in spec.free and "scale" not in start
     n_screen = starts - (1 if use_init else 0)
-    opts = ModelOptions(order, p_max, longitudinal, detector, loss, float(loss_scale))
-    screen_opts = ModelOptions(min(order, screen_order), p_max, longitudinal, detector, loss, float(loss_scale))
+    opts = ModelOptions(order, p_max, longitudinal, detector, loss, float(loss_scale), cross_section,
+                        orientations_for(order))
+    screen_order = min(order, screen_order)
+    screen_opts = ModelOptions(screen_order, p_max, longitudinal, detector, loss, float(loss_scale), cross_section,
+                               orientations_for(screen_order))
     cfg = FitSettings(spec, opts, screen_opts, solver, float(rtol), float(atol), max_steps, use_init, init_scale, n_screen,
                   int(screen_samples))
     return cfg, z_start
@@ -120,6 +143,7 @@ def fit(
     max_steps: int = 256,
     rtol: float = 1e-5,
     atol: float = 1e-7,
+    cross_section: str = "circle",
     aperture_deg: float = 0.0,
 ) -> FitResult:
     """Fit fiber parameters to far-field readings (``docs/fitting.md``).
@@ -128,11 +152,13 @@ def fit(
       data: :class:`hairjax.io.Measurements` (or a :class:`FitProblem` from :func:`fit_problem`).
       init: None (a coarse grid search finds the starts), :class:`HairParams`, a previous
         :class:`FitResult`, or a dict with any of eta, sigma_a, beta_m, beta_n, alpha
-        (radians) or alpha_deg, scale, eumelanin, pheomelanin. Fixed parameters take their
-        value from here (scale defaults to 1).
+        (radians) or alpha_deg, scale, eumelanin, pheomelanin, and for an elliptical section
+        aspect and rotation (radians) or rotation_deg. Fixed parameters take their value from
+        here (scale defaults to 1, aspect to 1, rotation to 0).
       free: names of the fitted parameters (default all): among eta, sigma_a, beta_m, beta_n,
-        alpha, scale; with absorption="melanin" eumelanin and pheomelanin replace sigma_a.
-        A comma-separated string works too.
+        alpha, scale; with absorption="melanin" eumelanin and pheomelanin replace sigma_a;
+        with cross_section="ellipse" also aspect and rotation, with "random" aspect. A
+        comma-separated string works too.
       solver: "lm" (Levenberg-Marquardt, default), "gn" (Gauss-Newton), "dogleg", "bfgs".
       loss: "linear" (least squares), "huber" or "cauchy" (robust to outliers), on
         normalised residuals with ``loss_scale`` (in sigmas) as the soft threshold.
@@ -147,6 +173,12 @@ def fit(
       max_steps, rtol, atol: solver limits and tolerances (optimistix's Cauchy test on the
         change of z and of the residuals, in the RMS norm). The step left at the end is
         measured and reported (``optimality``).
+      cross_section: "circle" (default), "ellipse" (the equal-area ellipse
+        ``Ellipse(aspect ** -0.5, aspect ** 0.5, rotation)`` at one unknown mounting rotation,
+        plus the rows' ``Measurements.rotation``) or "random" (that ellipse in the random
+        orientation: no rotation). sigma_a stays per radius of the circle of equal area.
+        Reported in the canonical form aspect = minor / major <= 1, rotation the major axis's
+        (docs/fitting.md §3).
       aperture_deg: angular radius of the detector aperture, modelled by a four-point ring
         (second order in the radius; costs 4x). 0: point detector.
 
@@ -154,12 +186,15 @@ def fit(
     or leaves a parameter undetermined says so in ``warnings`` and ``trustworthy``.
     """
     t0 = time.perf_counter()
-    problem = data if isinstance(data, FitProblem) else fit_problem(data, aperture_deg=aperture_deg)
+    choice_option("cross_section", cross_section, SECTIONS)
+    problem = (data if isinstance(data, FitProblem)
+               else fit_problem(data, aperture_deg=aperture_deg, cross_section=cross_section))
+    _check_section(problem, cross_section)
     cfg, z_start = _prepare(
         problem.channels, problem.value.dtype, init, free=free, solver=solver, loss=loss, loss_scale=loss_scale,
         absorption=absorption, wavelengths=wavelengths, order=order, p_max=p_max, longitudinal=longitudinal,
         detector=detector, starts=starts, screen_samples=screen_samples, screen_order=screen_order,
-        max_steps=max_steps, rtol=rtol, atol=atol,
+        max_steps=max_steps, rtol=rtol, atol=atol, cross_section=cross_section,
     )
     core = fit_core_jit(problem, z_start, cfg)
     core = jax.device_get(core)
@@ -199,11 +234,14 @@ def fit_batch(datasets, init=None, *, devices=None, **kwargs):
     unknown = set(kwargs) - set(_FIT_DEFAULTS)
     if unknown:
         raise TypeError(f"fit_batch got unexpected options {sorted(unknown)}")
-    first = fit_problem(datasets[0], aperture_deg=aperture_deg)
+    section = opts["cross_section"]
+    choice_option("cross_section", section, SECTIONS)
+    first = fit_problem(datasets[0], aperture_deg=aperture_deg, cross_section=section)
     row_length = first.value.shape[1]
-    layouts = [_layout(np.asarray(d.theta_o, dtype=float), row_length=row_length)[0].shape[0] for d in datasets]
+    layouts = [_layout(row_keys(d, first.by_azimuth), row_length=row_length)[0].shape[0] for d in datasets]
     rows = max(layouts)
-    problems = [fit_problem(d, aperture_deg=aperture_deg, row_length=row_length, rows=rows) for d in datasets]
+    problems = [fit_problem(d, aperture_deg=aperture_deg, row_length=row_length, rows=rows, cross_section=section)
+                for d in datasets]
     for k, p in enumerate(problems):
         if p.num_samples != first.num_samples:
             raise ValueError(f"datasets[{k}] has {p.num_samples} samples, datasets[0] {first.num_samples}: "
@@ -237,7 +275,8 @@ def fit_solve(problem: FitProblem, init, **kwargs):
     ``init`` as in :func:`fit` (a previous :class:`FitResult` is a good start). Options as
     :func:`fit`, but no grid search (``starts`` is ignored) and tighter default tolerances.
     Returns a dict of physical parameters (eta, sigma_a, beta_m, beta_n, alpha, scale, and
-    melanin concentrations if so fitted). Its derivatives with respect to ``problem.value``
+    melanin concentrations, aspect and rotation if so fitted; the shape as parameterised,
+    not in the canonical form of :class:`FitResult`). Its derivatives with respect to ``problem.value``
     (or ``problem.weight``) come from the implicit function theorem at the optimum
     (``optimistix.ImplicitAdjoint``), not from unrolling the iterations.
     """
@@ -247,6 +286,7 @@ def fit_solve(problem: FitProblem, init, **kwargs):
         raise TypeError(f"fit_solve got unexpected options {sorted(unknown)}")
     if init is None:
         raise ValueError("fit_solve needs init (e.g. the FitResult of hairjax.fit)")
+    _check_section(problem, opts["cross_section"])
     cfg, z_start = _prepare(problem.channels, problem.value.dtype, init, **opts)
     return _fit_solve_jit(problem, z_start, cfg)
 
@@ -323,6 +363,10 @@ def fit_objective(data, init=None, **kwargs) -> FitObjective:
     unknown = set(kwargs) - set(_FIT_DEFAULTS)
     if unknown:
         raise TypeError(f"fit_objective got unexpected options {sorted(unknown)}")
-    problem = data if isinstance(data, FitProblem) else fit_problem(data, aperture_deg=aperture_deg)
-    cfg, z_start = _prepare(problem.channels, problem.value.dtype, init, **{**_FIT_DEFAULTS, **kwargs})
+    opts = {**_FIT_DEFAULTS, **kwargs}
+    choice_option("cross_section", opts["cross_section"], SECTIONS)
+    problem = (data if isinstance(data, FitProblem)
+               else fit_problem(data, aperture_deg=aperture_deg, cross_section=opts["cross_section"]))
+    _check_section(problem, opts["cross_section"])
+    cfg, z_start = _prepare(problem.channels, problem.value.dtype, init, **opts)
     return FitObjective(problem, cfg, z_start)

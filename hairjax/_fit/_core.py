@@ -13,7 +13,7 @@ import optimistix as optx
 from ._layout import FitProblem, subsample
 from ._parameters import ParameterVector
 from ._screen import screened_starts
-from ._solve import ModelOptions, diagnostics, full_z, linear_scale, solve
+from ._solve import ModelOptions, diagnostics, full_z, linear_scale, quadrature_chi2, solve
 
 
 class CoreOutcome(NamedTuple):
@@ -23,7 +23,9 @@ class CoreOutcome(NamedTuple):
     and J^T r of the robust residual in z; the plain chi^2, normalised residuals and model
     readings (N, C) in the data's order; the physical parameters and their Jacobian in the free
     z (for the delta method); per stage-1 start its cost, final z, result code and steps; the
-    screening costs of the grid starts; the number of readings in the subsample.
+    screening costs of the grid starts; the number of readings in the subsample; for an
+    elliptical section the quadrature error in chi^2 (:func:`._solve.quadrature_chi2`; 0 for
+    the circle, whose smooth integrand the verdict checks by its rule of thumb).
     """
 
     z_free: jnp.ndarray
@@ -44,6 +46,7 @@ class CoreOutcome(NamedTuple):
     start_steps: jnp.ndarray
     screen_cost: jnp.ndarray
     sub_readings: jnp.ndarray
+    quadrature_chi2: jnp.ndarray
 
 
 class FitSettings(eqx.Module):
@@ -96,12 +99,14 @@ def fit_core(problem: FitProblem, z_start, cfg: FitSettings) -> CoreOutcome:
                   cfg.max_steps, adj, with_jacobian=True, curvature=100.0)
     jtj, jtr, chi2, r_plain, phys_jac, phys, model = diagnostics(problem, final.z_free, z_start, spec, cfg.opts,
                                                                  final.residual, final.jacobian)
+    z_full = full_z(final.z_free, z_start, spec)
+    q_chi2 = jnp.zeros((), dtype) if spec.section == "circle" else quadrature_chi2(problem, z_full, spec, cfg.opts)
     return CoreOutcome(
-        z_free=final.z_free, z_full=full_z(final.z_free, z_start, spec), steps=final.steps, result=final.result,
+        z_free=final.z_free, z_full=z_full, steps=final.steps, result=final.result,
         cost=final.cost, jtj=jtj, jtr=jtr, chi2=chi2, residual=problem.to_samples(r_plain),
         model=problem.to_samples(model), phys_jac=phys_jac, phys=phys, start_costs=stage1.cost,
         start_values=stage1.z_free, start_results=stage1.result, start_steps=stage1.steps, screen_cost=screen_cost,
-        sub_readings=jnp.sum(sub.weight > 0),
+        sub_readings=jnp.sum(sub.weight > 0), quadrature_chi2=q_chi2,
     )
 
 

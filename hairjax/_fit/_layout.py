@@ -1,9 +1,14 @@
-"""The fit's data layout: samples in rows of equal detector inclination (docs/fitting.md).
+"""The fit's data layout: samples in rows of equal incident direction (docs/fitting.md).
 
 A goniophotometer scan shares one detector inclination theta_o over many samples, and every
-h-dependent quantity of the far field depends on theta_o only (:mod:`hairjax._farfield`). The
-samples are therefore laid out in rows of equal theta_o, (R, M), padded with masked samples,
-so that the path quantities are computed once per row.
+h-dependent quantity of the far field of a circular fiber depends on theta_o only
+(:mod:`hairjax._farfield`). The samples are therefore laid out in rows of equal theta_o,
+(R, M), padded with masked samples, so that the path quantities are computed once per row.
+An elliptical section with a fixed rotation sees the detector's azimuth too, relative to the
+section's axes: its rows are those of equal (theta_o, phi_o - rotation of the row), the
+row's rotation being the rig's (``Measurements.rotation``, 0 without it); the fitted mounting
+rotation is added in the model. The random orientation averages over the rotation, so it
+depends on theta_o alone again and uses the circle's rows.
 """
 
 from __future__ import annotations
@@ -18,14 +23,22 @@ import numpy as np
 from .._directions import direction_angles
 from .._quadrature import offset_directions, ring_rule
 from .._tuning import FIT_ROW_COST
+from .._validate import choice_option
 from ..io import Measurements
+from ._parameters import SECTIONS
 
 
 class RowGeometry(eqx.Module):
-    """Samples laid out in rows of equal detector inclination: per row (R,), per sample (R, M)."""
+    """Samples laid out in rows of equal incident direction: per row (R,), per sample (R, M).
+
+    ``cos_psi_row``, ``sin_psi_row``: the row's detector azimuth less its rig rotation,
+    phi_o - rotation (meaningful where rows are keyed by it: ``FitProblem.by_azimuth``).
+    """
 
     sin_o_row: jnp.ndarray
     cos_o_row: jnp.ndarray
+    cos_psi_row: jnp.ndarray
+    sin_psi_row: jnp.ndarray
     sin_o: jnp.ndarray
     cos_o: jnp.ndarray
     sin_i: jnp.ndarray
@@ -41,7 +54,8 @@ class FitProblem(eqx.Module):
     directions of :func:`hairjax._quadrature.ring_rule` around each detector, whose mean is
     the mean over the aperture to second order in its radius. ``index`` (N,) gives the flat
     position in the (R, M) layout of each original sample, so ``value.reshape(-1, C)[index]``
-    is the original table.
+    is the original table. ``by_azimuth``: rows are keyed by (theta_o, phi_o - rotation), as
+    an elliptical section with a fixed rotation needs (``fit_problem(..., cross_section=)``).
     """
 
     geometry: RowGeometry
@@ -51,6 +65,7 @@ class FitProblem(eqx.Module):
     stencil: RowGeometry | None
     channels: tuple = eqx.field(static=True)
     sigma_given: bool = eqx.field(static=True)
+    by_azimuth: bool = eqx.field(static=True, default=False)
 
     @property
     def num_samples(self) -> int:
@@ -83,13 +98,30 @@ def _choose_row_length(counts):
     return best[1]
 
 
-def _layout(theta_o, *, row_length=None, rows=None):
-    """Rows of samples with equal theta_o: (sample index (R, M), mask (R, M))."""
-    uniq, inv = np.unique(theta_o, return_inverse=True)
-    counts = np.bincount(inv, minlength=uniq.size)
+def _wrap(x):
+    return np.angle(np.exp(1j * x))
+
+
+def row_keys(data: Measurements, by_azimuth: bool):
+    """What the samples of one row share: theta_o (N,), or (theta_o, phi_o - rotation) (N, 2)."""
+    theta_o = np.asarray(data.theta_o, dtype=float)
+    if not by_azimuth:
+        return theta_o
+    rotation = 0.0 if data.rotation is None else np.asarray(data.rotation, dtype=float)
+    return np.stack([theta_o, _wrap(np.asarray(data.phi_o, dtype=float) - rotation)], axis=-1)
+
+
+def _layout(keys, *, row_length=None, rows=None):
+    """Rows of samples with equal keys (:func:`row_keys`): (sample index (R, M), mask (R, M))."""
+    if keys.ndim == 1:
+        uniq, inv = np.unique(keys, return_inverse=True)
+    else:
+        uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+    counts = np.bincount(inv, minlength=uniq.shape[0])
     m = _choose_row_length(counts) if row_length is None else int(row_length)
     index_rows, mask_rows = [], []
-    for k in range(uniq.size):
+    for k in range(uniq.shape[0]):
         members = np.nonzero(inv == k)[0]
         for start in range(0, members.size, m):
             chunk = members[start:start + m]
@@ -121,24 +153,29 @@ def _angles(w):
     return tuple(np.asarray(x) for x in direction_angles(jnp.asarray(w)))
 
 
-def _geometry(index, wo, wi, dtype):
+def _geometry(index, wo, wi, rotation, dtype):
     sin_o, cos_o, phi_o = _angles(wo)
     sin_i, cos_i, phi_i = _angles(wi)
     take = lambda x: jnp.asarray(x[index], dtype)  # noqa: E731
     row0 = index[:, 0]
+    psi = phi_o[row0] - rotation[row0]
     return RowGeometry(
-        jnp.asarray(sin_o[row0], dtype), jnp.asarray(cos_o[row0], dtype), take(sin_o), take(cos_o), take(sin_i),
-        take(cos_i), take(phi_i - phi_o),
+        jnp.asarray(sin_o[row0], dtype), jnp.asarray(cos_o[row0], dtype), jnp.asarray(np.cos(psi), dtype),
+        jnp.asarray(np.sin(psi), dtype), take(sin_o), take(cos_o), take(sin_i), take(cos_i), take(phi_i - phi_o),
     )
 
 
-def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=None) -> FitProblem:
+def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=None,
+                cross_section="circle") -> FitProblem:
     """Lay out ``data`` for :func:`fit` / :func:`fit_solve` (NumPy; the geometry must be concrete).
 
     ``aperture_deg``: angular radius of the detector aperture to model
     (:func:`hairjax._quadrature.ring_rule`; 0 = a point detector). ``row_length`` and ``rows``
-    force a layout shape (to stack problems for a batch).
+    force a layout shape (to stack problems for a batch). ``cross_section``: the section the
+    fit will use ("circle", "ellipse", "random"); "ellipse" keys the rows by the detector's
+    azimuth too (:class:`FitProblem`).
     """
+    choice_option("cross_section", cross_section, SECTIONS)
     if not isinstance(data, Measurements):
         raise TypeError(f"data must be hairjax.io.Measurements, got {type(data).__name__}")
     if data.value.ndim != 2:
@@ -153,7 +190,7 @@ def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=N
     for name, x in (("theta_i", ti), ("theta_o", to)):
         if not np.all(np.abs(x) <= 0.5 * np.pi):
             problems.append(f"data.{name} must be finite and in [-pi/2, pi/2] radians")
-    for name in ("phi_i", "phi_o"):
+    for name in ("phi_i", "phi_o") + (() if data.rotation is None else ("rotation",)):
         if not np.all(np.isfinite(np.asarray(getattr(data, name)))):
             problems.append(f"data.{name} must be finite")
     if not np.all(np.isfinite(value_np)):
@@ -165,14 +202,16 @@ def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=N
     if problems:
         raise ValueError("; ".join(problems))
     dtype = jnp.result_type(data.value, 1.0)
-    index, mask = _layout(to, row_length=row_length, rows=rows)
+    by_azimuth = cross_section == "ellipse"
+    index, mask = _layout(row_keys(data, by_azimuth), row_length=row_length, rows=rows)
     wi, wo = np.asarray(data.wi, dtype=float), np.asarray(data.wo, dtype=float)
-    geometry = _geometry(index, wo, wi, dtype)
+    rotation = np.zeros(ti.shape) if data.rotation is None else np.asarray(data.rotation, dtype=float)
+    geometry = _geometry(index, wo, wi, rotation, dtype)
     stencil = None
     if aperture > 0:
         r, psi = ring_rule(math.radians(aperture))
         offs = offset_directions(to, np.asarray(data.phi_o, dtype=float), r, psi)  # (N, 4, 3)
-        geoms = [_geometry(index, offs[:, k], wi, dtype) for k in range(4)]
+        geoms = [_geometry(index, offs[:, k], wi, rotation, dtype) for k in range(4)]
         stencil = jax.tree.map(lambda *xs: jnp.stack(xs), *geoms)
     sigma = default_sigma(value_np) if data.sigma is None else np.asarray(data.sigma, dtype=float)
     weight = np.where(mask[..., None], 1.0 / sigma[index], 0.0)
@@ -182,7 +221,7 @@ def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=N
     flat_pos[flat_index[flat_mask]] = np.nonzero(flat_mask)[0]
     return FitProblem(
         geometry, jnp.asarray(value_np[index], dtype), jnp.asarray(weight, dtype), jnp.asarray(flat_pos), stencil,
-        tuple(data.channels), data.sigma is not None,
+        tuple(data.channels), data.sigma is not None, by_azimuth,
     )
 
 
@@ -190,7 +229,8 @@ def stack_problems(problems):
     """Stack FitProblems of identical layout along a leading fiber axis (for vmap)."""
     first = problems[0]
     for k, p in enumerate(problems[1:], 1):
-        if p.value.shape != first.value.shape or p.channels != first.channels or p.sigma_given != first.sigma_given:
+        if (p.value.shape != first.value.shape or p.channels != first.channels or p.sigma_given != first.sigma_given
+                or p.by_azimuth != first.by_azimuth):
             raise ValueError(f"problems[{k}] has layout {p.value.shape}, channels {p.channels}; "
                              f"problems[0] {first.value.shape}, {first.channels}")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
@@ -201,7 +241,7 @@ def _slice_geometry(g, cols=None, rows=None, lead=0):
     per_row = lambda x: x[pre + (rows,)] if rows is not None else x  # noqa: E731
     every = slice(None)
     per_sample = lambda x: x[pre + ((rows if rows is not None else every), (cols if cols is not None else every))]  # noqa: E731
-    return RowGeometry(per_row(g.sin_o_row), per_row(g.cos_o_row),
+    return RowGeometry(*(per_row(x) for x in (g.sin_o_row, g.cos_o_row, g.cos_psi_row, g.sin_psi_row)),
                        *(per_sample(x) for x in (g.sin_o, g.cos_o, g.sin_i, g.cos_i, g.phi)))
 
 
@@ -219,4 +259,4 @@ def subsample(problem: FitProblem, max_samples):
         sl = (rows,)
     stencil = None if problem.stencil is None else _slice_geometry(problem.stencil, cols, rows, lead=1)
     return FitProblem(_slice_geometry(problem.geometry, cols, rows), problem.value[sl], problem.weight[sl],
-                      problem.index, stencil, problem.channels, problem.sigma_given)
+                      problem.index, stencil, problem.channels, problem.sigma_given, problem.by_azimuth)

@@ -5,6 +5,14 @@ The fit minimises over a well-conditioned vector z (each entry O(1) and without 
     eta = 1 + exp(z_eta)           sigma_a = exp(z_sigma)       (or melanin: c = exp(z_c))
     beta = 1 / (1 + exp(-z_beta))  (beta_m and beta_n; ~ log beta for small beta)
     alpha = z_alpha (radians)      scale = exp(z_scale)
+    aspect = exp(z_aspect)         rotation = z_rotation (radians)
+
+An elliptical section (``section="ellipse"``, or ``"random"`` for the random orientation,
+which has no rotation) is the equal-area ellipse ``Ellipse(aspect ** -0.5, aspect ** 0.5,
+rotation)``: log-aspect is symmetric about the circle, and the rotation (period pi) enters
+only through the ellipse's axes. The map is two-to-one ((k, rho) and (1 / k, rho + pi / 2) are
+the same ellipse); results are reported in the canonical form aspect <= 1
+(:func:`hairjax._fit._result.canonical_shape`).
 """
 
 from __future__ import annotations
@@ -25,6 +33,13 @@ ABSORPTIONS = ("sigma_a", "melanin")
 PARAMETERS = FIELDS + ("scale",)
 MELANIN_PARAMETERS = ("eta", "eumelanin", "pheomelanin", "beta_m", "beta_n", "alpha", "scale")
 MELANIN = ("eumelanin", "pheomelanin")
+SECTIONS = ("circle", "ellipse", "random")
+SHAPE_PARAMETERS = {"circle": (), "ellipse": ("aspect", "rotation"), "random": ("aspect",)}
+
+
+def parameter_names(absorption, section):
+    """The fit's parameter names, in the order of z."""
+    return (MELANIN_PARAMETERS if absorption == "melanin" else PARAMETERS) + SHAPE_PARAMETERS[section]
 
 
 class ParameterVector(eqx.Module):
@@ -34,10 +49,11 @@ class ParameterVector(eqx.Module):
     num_channels: int = eqx.field(static=True)
     free: tuple = eqx.field(static=True)  # group names
     melanin_basis: tuple | None = eqx.field(static=True)  # ((C,), (C,)) coefficients
+    section: str = eqx.field(static=True, default="circle")
 
     @property
     def groups(self):
-        names = MELANIN_PARAMETERS if self.absorption == "melanin" else PARAMETERS
+        names = parameter_names(self.absorption, self.section)
         sizes = {"sigma_a": self.num_channels}
         out, k = {}, 0
         for n in names:
@@ -77,6 +93,10 @@ class ParameterVector(eqx.Module):
             out["sigma_a"] = eu[..., None] * b_eu + ph[..., None] * b_ph
         else:
             out["sigma_a"] = jnp.exp(z[..., g["sigma_a"][0]:g["sigma_a"][-1] + 1])
+        if "aspect" in g:
+            out["aspect"] = jnp.exp(at("aspect"))
+        if "rotation" in g:
+            out["rotation"] = at("rotation")
         return out
 
     def from_physical(self, phys, dtype):
@@ -95,6 +115,10 @@ class ParameterVector(eqx.Module):
         else:
             s = np.broadcast_to(np.asarray(phys["sigma_a"], dtype=float), (self.num_channels,))
             z[g["sigma_a"][0]:g["sigma_a"][-1] + 1] = np.log(np.maximum(s, 1e-6))
+        if "aspect" in g:
+            z[g["aspect"][0]] = math.log(float(phys["aspect"]))
+        if "rotation" in g:
+            z[g["rotation"][0]] = float(phys["rotation"])
         return jnp.asarray(z, dtype)
 
 
@@ -113,16 +137,18 @@ def _melanin_basis(num_channels, wavelengths):
             tuple(float(x) for x in pheomelanin_spectrum(jnp.asarray(wl))))
 
 
-def parameter_vector(num_channels, *, free, absorption, wavelengths) -> ParameterVector:
+def parameter_vector(num_channels, *, free, absorption, wavelengths, section="circle") -> ParameterVector:
     choice_option("absorption", absorption, ABSORPTIONS)
-    names = MELANIN_PARAMETERS if absorption == "melanin" else PARAMETERS
+    choice_option("cross_section", section, SECTIONS)
+    names = parameter_names(absorption, section)
     if isinstance(free, str):
         free = tuple(x.strip() for x in free.split(",") if x.strip())
     free = tuple(free)
     for f in free:
         if f not in names:
-            raise ValueError(f"free entries must be among {names} (absorption={absorption!r}), got {f!r}")
+            raise ValueError(f"free entries must be among {names} (absorption={absorption!r}, "
+                             f"cross_section={section!r}), got {f!r}")
     if not free:
         raise ValueError("free must name at least one parameter")
     basis = _melanin_basis(num_channels, wavelengths) if absorption == "melanin" else None
-    return ParameterVector(absorption, num_channels, tuple(n for n in names if n in free), basis)
+    return ParameterVector(absorption, num_channels, tuple(n for n in names if n in free), basis, section)

@@ -8,9 +8,10 @@ import math
 import numpy as np
 
 from .._azimuthal import azimuthal_scale
+from .._cross_section import Circle, Ellipse
 from .._params import FIELDS, HairParams
 from .._thirdparty import result_names
-from ._parameters import MELANIN, PARAMETERS
+from ._parameters import MELANIN, PARAMETERS, SHAPE_PARAMETERS
 
 
 @dataclasses.dataclass
@@ -21,8 +22,9 @@ class FitResult:
       params: fitted :class:`HairParams` (tilt in radians).
       scale: fitted (or fixed) calibration factor.
       stderr: standard errors, a dict with keys eta, sigma_a, beta_m, beta_n, alpha, scale
-        (and eumelanin, pheomelanin with absorption="melanin"); NaN for fixed parameters,
-        inf where the data do not determine the parameter at all.
+        (and eumelanin, pheomelanin with absorption="melanin"; aspect, and rotation in
+        radians, with an elliptical section); NaN for fixed parameters, inf where the data do
+        not determine the parameter at all.
       melanin: {"eumelanin", "pheomelanin"} when fitted so, else None.
       covariance: covariance of the free entries of z (the fit's internal vector), with
         ``labels``.
@@ -39,6 +41,10 @@ class FitResult:
       starts: (cost, steps, result) of every start (stage 1, on the subsample).
       optimality: the Gauss-Newton step still left at the end, in standard errors (max over
         the free parameters); above 0.1 the verdict says the solver stopped early.
+      cross_section: "circle", "ellipse" or "random" (the fit's ``cross_section``).
+      aspect: the equal-area ellipse's minor / major axis ratio (<= 1), or None for the circle.
+      rotation: the major axis's mounting rotation in radians, in [-pi/2, pi/2), from y toward
+        z (None for the circle and the random orientation). :attr:`section` is the ellipse.
     """
 
     params: HairParams
@@ -66,6 +72,18 @@ class FitResult:
     trustworthy: bool
     starts: list
     optimality: float = 0.0
+    cross_section: str = "circle"
+    aspect: float | None = None
+    rotation: float | None = None
+
+    @property
+    def section(self):
+        """The fitted cross-section: :class:`hairjax.Circle`, or the equal-area
+        :class:`hairjax.Ellipse` ``(aspect ** -0.5, aspect ** 0.5, rotation)`` (rotation None for
+        the random orientation), as :func:`hairjax.bcsdf_far` takes it."""
+        if self.cross_section == "circle":
+            return Circle()
+        return Ellipse(self.aspect**-0.5, self.aspect**0.5, self.rotation)
 
     def to_dict(self):
         """The JSON layout of ``hairjax fit --out`` (docs/fitting.md)."""
@@ -88,10 +106,15 @@ class FitResult:
             for k in MELANIN:
                 params[k] = float(self.melanin[k])
                 stderr[k] = num(se[k])
+        if self.aspect is not None:
+            params["aspect"], stderr["aspect"] = float(self.aspect), num(se["aspect"])
+        if self.rotation is not None:
+            params["rotation_deg"] = math.degrees(float(self.rotation))
+            stderr["rotation_deg"] = num(math.degrees(float(se["rotation"])))
         from .. import __version__
 
         return {
-            "params": params, "stderr": stderr, "converged": bool(self.converged), "trustworthy": bool(self.trustworthy),
+            "cross_section": self.cross_section, "params": params, "stderr": stderr, "converged": bool(self.converged), "trustworthy": bool(self.trustworthy),
             "warnings": list(self.warnings), "chi2_per_dof": num(self.chi2_per_dof), "chi2": num(self.chi2),
             "dof": int(self.dof), "cost": num(self.cost), "steps": int(self.steps), "solver": self.solver,
             "result": self.result, "loss": self.loss, "free": list(self.free), "channels": list(self.channels),
@@ -113,6 +136,11 @@ class FitResult:
         rows.append(("alpha (deg)", math.degrees(float(self.params.alpha)), math.degrees(float(self.stderr["alpha"])),
                      None if truth is None else math.degrees(float(truth.alpha))))
         rows.append(("scale", float(self.scale), self.stderr["scale"], truth_scale))
+        if self.aspect is not None:
+            rows.append(("aspect", float(self.aspect), self.stderr["aspect"], None))
+        if self.rotation is not None:
+            rows.append(("rotation (deg)", math.degrees(float(self.rotation)),
+                         math.degrees(float(self.stderr["rotation"])), None))
         head = f"{'parameter':<14}{'fitted':>12}{'1-sigma':>11}" + ("" if truth is None else f"{'true':>11}{'off/sigma':>11}")
         lines = [head, "-" * len(head)]
         for name, v, e, t in rows:
@@ -127,10 +155,44 @@ class FitResult:
         return "\n".join(lines)
 
 
-_RELATIVE_LIMIT = {"sigma_a": 0.25, "beta_m": 0.25, "beta_n": 0.25, "scale": 0.25, "eumelanin": 0.25}
+_RELATIVE_LIMIT = {"sigma_a": 0.25, "beta_m": 0.25, "beta_n": 0.25, "scale": 0.25, "eumelanin": 0.25, "aspect": 0.05}
+# Beyond these standard errors an angle is "poorly constrained" (radians).
+_ANGLE_LIMIT = {"alpha": math.radians(1.0), "rotation": math.radians(5.0)}
 
 
-def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_chi2, converged, result, others, order):
+def canonical_shape(phys, phys_jac):
+    """The fitted shape in its canonical form, in place: aspect = minor / major <= 1, the
+    rotation that of the major axis, in [-pi/2, pi/2) (the aspect k at rotation rho is the
+    aspect 1 / k at rho + pi / 2, and rho has period pi). The Jacobians follow the map."""
+    if "aspect" not in phys:
+        return
+    k = float(phys["aspect"])
+    if k > 1.0:
+        phys["aspect"] = np.asarray(1.0 / k)
+        phys_jac["aspect"] = -np.asarray(phys_jac["aspect"]) / (k * k)
+    if "rotation" in phys:
+        r = float(phys["rotation"]) + (0.5 * math.pi if k > 1.0 else 0.0)
+        phys["rotation"] = np.asarray(r - math.pi * math.floor(r / math.pi + 0.5))
+
+
+def _canonical_z(spec, z_free):
+    """Free z vectors (S, nf) of starts with the shape in canonical form (z_aspect <= 0), and
+    the position of the rotation among the free entries (None without it), whose differences
+    are to be taken modulo pi."""
+    z = np.array(z_free, dtype=float)
+    free = list(spec.free_index)
+    at = {name: free.index(spec.groups[name][0]) for name in ("aspect", "rotation")
+          if name in spec.groups and spec.groups[name][0] in free}
+    if "aspect" in at:
+        flip = z[:, at["aspect"]] > 0
+        z[:, at["aspect"]] = -np.abs(z[:, at["aspect"]])
+        if "rotation" in at:
+            z[:, at["rotation"]] += np.where(flip, 0.5 * math.pi, 0.0)
+    return z, at.get("rotation")
+
+
+def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_chi2, converged, result, others, order,
+            quadrature=(0.0, 1)):
     """Warnings, in words, and whether none of them is serious."""
     warn, serious = [], False
     if not converged:
@@ -165,16 +227,19 @@ def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_c
             continue
         if name == "eta":
             bad = e > 0.02 * v
-        elif name == "alpha":
-            bad = e > math.radians(1.0)
+        elif name in _ANGLE_LIMIT:
+            bad = e > _ANGLE_LIMIT[name]
         elif name == "pheomelanin":
             bad = e > 0.25 * max(float(phys["eumelanin"]), float(v), 1e-3)
         else:
             bad = np.any(e > _RELATIVE_LIMIT[name] * np.abs(v))
         if np.any(bad):
-            shown = f"{math.degrees(float(e)):.2g} deg" if name == "alpha" else np.array2string(e, precision=2)
+            shown = f"{math.degrees(float(e)):.2g} deg" if name in _ANGLE_LIMIT else np.array2string(e, precision=2)
             warn.append(f"{name} is poorly constrained by these data (standard error {shown})")
             serious = True
+    if "rotation" in spec.free and float(phys["aspect"]) > 0.9 and any(w.startswith("rotation") for w in warn):
+        warn.append(f"the fitted section is nearly round (aspect {float(phys['aspect']):.3g}), so its rotation is "
+                    "hardly seen: fix the rotation, or fit cross_section='circle' or 'random'")
     for name in ("beta_m", "beta_n"):
         if name in spec.free and not 0.02 < float(phys[name]) < 0.95:
             warn.append(f"{name} = {float(phys[name]):.3g} is at the edge of its range: the data may not determine it")
@@ -197,6 +262,15 @@ def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_c
             f"beta_n = {float(phys['beta_n']):.3g} is narrow for order={order} (order x s = {order * s:.2g} < 4): the "
             f"model's quadrature error may bias the fit; refit with order >= {int(math.ceil(4.0 / s))}"
         )
+        serious = True
+    # A traced section's quadrature error, measured against the refined rule: serious beyond a
+    # tenth of the noise variance per reading (chi^2 / dof then 10 % high from it alone).
+    q_chi2, n_readings = quadrature
+    if q_chi2 > 0.1 * n_readings:
+        more = " and orientations" if spec.section == "random" else ""
+        warn.append(
+            f"the model's quadrature error at order={order} is {math.sqrt(q_chi2 / n_readings):.2g} sigma rms (against "
+            f"twice the nodes over h{more}): it may bias the fit; refit with order >= {2 * order}")
         serious = True
     for note in others:
         warn.append(note)
@@ -232,8 +306,10 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
     sd = np.where(undetermined, np.inf, sd)
     corr = cov / np.outer(np.where(sd > 0, sd, 1), np.where(sd > 0, sd, 1)) if nf > 1 else None
     phys = {k: np.asarray(v) for k, v in core.phys.items()}
+    phys_jac = {k: np.asarray(v) for k, v in core.phys_jac.items()}
+    canonical_shape(phys, phys_jac)
     se = {}
-    for k, jac in core.phys_jac.items():
+    for k, jac in phys_jac.items():
         jac = np.asarray(jac, dtype=float)  # (..., nf)
         j2 = jac.reshape(-1, nf)
         var = np.einsum("ij,jk,ik->i", j2, cov, j2)
@@ -252,14 +328,17 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
     # statistically equal cost: parameters apart by > 3 of their subsample standard errors.
     others = []
     costs = np.asarray(core.start_costs, float)
-    vals = np.asarray(core.start_values, float)
+    vals, rot_at = _canonical_z(spec, core.start_values)
     best = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
     sub_scale = math.sqrt(n_readings / max(int(core.sub_readings), 1))
     sd_sub = np.where(np.isfinite(sd) & (sd > 0), sd * sub_scale, np.inf)
     for k in range(costs.shape[0]):
         if k == best or not np.isfinite(costs[k]):
             continue
-        if costs[k] - costs[best] < max(1.0, 1e-3 * costs[best]) * inflate**2 and np.any(np.abs(vals[k] - vals[best]) > 3 * sd_sub):
+        apart = vals[k] - vals[best]
+        if rot_at is not None:  # the same ellipse at rotations pi apart
+            apart[rot_at] -= math.pi * np.round(apart[rot_at] / math.pi)
+        if costs[k] - costs[best] < max(1.0, 1e-3 * costs[best]) * inflate**2 and np.any(np.abs(apart) > 3 * sd_sub):
             others.append(
                 f"start {k} reached a different minimum of nearly the same cost ({costs[k]:.6g} vs {costs[best]:.6g} "
                 "on the subsample): the data do not single out one solution"
@@ -273,13 +352,13 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
     converged = code == 0
     warnings, trustworthy = _assess(
         spec, phys, se, corr, labels, chi2, dof, sigma_given, cfg.opts.loss, robust_chi2, converged, result, others,
-        cfg.opts.order,
+        cfg.opts.order, (float(core.quadrature_chi2), n_readings),
     )
     params = HairParams(*(phys[k] for k in FIELDS))
     melanin = None
     if spec.absorption == "melanin":
         melanin = {k: float(phys[k]) for k in MELANIN}
-    for k in PARAMETERS + MELANIN:
+    for k in PARAMETERS + MELANIN + SHAPE_PARAMETERS["ellipse"]:
         if k in phys and k not in se:
             se[k] = np.full(np.shape(phys[k]), np.nan)
     starts = [(float(c), int(s), names.get(int(r), str(int(r))))
@@ -290,5 +369,7 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
         residuals=np.asarray(core.residual), model=np.asarray(core.model), steps=int(core.steps),
         result=result, converged=converged, solver=cfg.solver, loss=cfg.opts.loss, free=spec.free,
         channels=tuple(problem_channels), sigma_given=sigma_given, seconds=seconds, warnings=warnings,
-        trustworthy=trustworthy, starts=starts, optimality=optimality,
+        trustworthy=trustworthy, starts=starts, optimality=optimality, cross_section=spec.section,
+        aspect=float(phys["aspect"]) if "aspect" in phys else None,
+        rotation=float(phys["rotation"]) if "rotation" in phys else None,
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
@@ -11,15 +12,18 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .._cross_section import ORIENTATIONS
 from .._thirdparty import result_code
 from ._model import far_field_rows
+from ._parameters import SHAPE_PARAMETERS
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs")
 LOSSES = ("linear", "huber", "cauchy")
 
 
 class ModelOptions(eqx.Module):
-    """The static options of the fit's model and loss: quadrature order, lobes, loss function."""
+    """The static options of the fit's model and loss: quadrature order, lobes, loss function,
+    cross-section ("circle", "ellipse" or "random") and the random orientation's rule."""
 
     order: int = eqx.field(static=True)
     p_max: int = eqx.field(static=True)
@@ -27,6 +31,13 @@ class ModelOptions(eqx.Module):
     detector: str = eqx.field(static=True)
     loss: str = eqx.field(static=True)
     loss_scale: float = eqx.field(static=True)
+    section: str = eqx.field(static=True, default="circle")
+    orientations: int = eqx.field(static=True, default=ORIENTATIONS)
+
+    def refined(self):
+        """The same model with twice the quadrature nodes (over h, and over the rotation for the
+        random orientation): the measure of the quadrature error (:func:`quadrature_chi2`)."""
+        return dataclasses.replace(self, order=2 * self.order, orientations=2 * self.orientations)
 
 
 def robust(r, loss, c):
@@ -51,8 +62,10 @@ def full_z(z_free, z_fixed, spec):
 
 def model(ph, problem, opts):
     """bcsdf_far on the layout, (R, M, C): at the detector, or averaged over the aperture stencil."""
+    shape = tuple(ph[k] for k in SHAPE_PARAMETERS[opts.section])
     f = lambda g: far_field_rows(ph["eta"], ph["sigma_a"], ph["beta_m"], ph["beta_n"], ph["alpha"], g,  # noqa: E731
-                                 opts.order, opts.p_max, opts.longitudinal, opts.detector)
+                                 opts.order, opts.p_max, opts.longitudinal, opts.detector, shape, opts.section,
+                                 opts.orientations)
     if problem.stencil is None:
         return f(problem.geometry)
     return jnp.mean(jax.vmap(f)(problem.stencil), axis=0)
@@ -160,6 +173,19 @@ def diagnostics(problem, z_free, z_fixed, spec, opts, r, jac):
     w = problem.weight
     model = problem.value + r_plain / jnp.where(w > 0, w, 1.0)
     return jtj, jtr, chi2, r_plain, phys_jac, phys, model
+
+
+def quadrature_chi2(problem, z_full, spec, opts):
+    """sum ((m_refined - m) / sigma)^2 at z: the model's quadrature error in the readings' noise.
+
+    The traced far field of an elliptical section converges slowly in the order (its A_p have
+    square-root kinks where total internal reflection sets in; docs/fitting.md §3), so the
+    fit measures the error against the refined rule (:meth:`ModelOptions.refined`) instead of
+    trusting a rule of thumb.
+    """
+    ph = spec.to_physical(z_full)
+    diff = ph["scale"] * (model(ph, problem, opts.refined()) - model(ph, problem, opts)) * problem.weight
+    return jnp.sum(diff * diff)
 
 
 def linear_scale(problem, z, spec, opts):
