@@ -4,7 +4,7 @@ The fiber: brown hair (eta 1.55, sigma_a (0.545, 0.906, 1.781) per radius of the
 equal area, beta_m 0.25, beta_n 0.3, tilt 2.5 deg), elliptical with aspect b / a = 0.7 (the
 equal-area ellipse) and its major axis at 30 deg. Data from the independent 3D ray tracer
 (hairjax.simulate(source="reference")), five light inclinations, azimuthal and
-incidence-plane scans, 1 % noise, unknown scale, fixed seeds:
+incidence-plane scans, 1 % noise and a floor of 0.1 % of the peak, unknown scale, fixed seeds:
 
 - "lobes": the model's roughness lobes on the traced smooth fiber (point detectors), so that
   only the cross-section can make a model disagree with the data;
@@ -22,6 +22,7 @@ docs/figures/fit_shape_bias.png.
 
     python experiments/fit_shape.py            # everything (an hour or so on 2 CPU cores)
     python experiments/fit_shape.py --quick    # smaller scan sets, fewer rays
+    python experiments/fit_shape.py --accuracy # only the accuracy table (minutes)
 """
 
 import argparse
@@ -51,11 +52,12 @@ def ellipse(aspect=ASPECT, rotation_deg=ROTATION_DEG):
 
 
 def simulate(geometry, roughness, section, rays, seed):
+    """1 % noise plus a floor of 0.1 % of each channel's peak (what the fit assumes without sigma)."""
+    noise = dict(noise_relative=0.01, noise_additive=0.001, scale=SCALE, seed=seed, cross_section=section)
     if roughness == "lobes":
         return hairjax.simulate(TRUTH, geometry, source="reference", roughness="lobes", rays=rays, aperture_deg=0.0,
-                                scale=SCALE, seed=seed, cross_section=section)
-    return hairjax.simulate(TRUTH, geometry, source="reference", rays=rays, aperture_deg=0.5, scale=SCALE, seed=seed,
-                            cross_section=section)
+                                **noise)
+    return hairjax.simulate(TRUTH, geometry, source="reference", rays=rays, aperture_deg=0.5, **noise)
 
 
 def row(label, r, seconds):
@@ -105,6 +107,7 @@ def scans_figure(data, fits, path):
         ax.set_title(f"theta_i = {t:g} deg, on the cone")
         ax_r.set_xlabel("phi_o (deg)")
         ax_r.axhline(0, color="k", lw=0.5)
+        ax_r.set_yscale("symlog", linthresh=3.0)
     axes[0, 0].set_ylabel("reading")
     axes[1, 0].set_ylabel("(fit - data) / sigma")
     axes[0, 0].legend(fontsize=7, ncol=2)
@@ -114,26 +117,30 @@ def scans_figure(data, fits, path):
     plt.close(fig)
 
 
-def bias_figure(aspects, by_aspect, rotations, by_rotation, path):
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    for xs, rs, xlabel, mark in ((aspects, by_aspect, "aspect (rotation 30 deg)", "o-"),
-                                 (rotations, by_rotation, "rotation deg (aspect 0.7)", "s-")):
-        eta = [100 * (float(r.params.eta) / 1.55 - 1) for r in rs]
-        sig = np.array([100 * (np.asarray(r.params.sigma_a) / np.asarray(TRUTH.sigma_a) - 1) for r in rs])
-        chi = [r.chi2_per_dof for r in rs]
-        ax = axes[0] if "aspect" in xlabel else axes[1]
-        ax.plot(xs, eta, mark, label="eta")
+def bias_figure(sweeps, path):
+    """The circular fit's bias in eta and sigma_a, and chi^2/dof of both fits, against aspect and rotation.
+
+    ``sweeps``: [(values, xlabel, circular results, elliptical results or None per value)].
+    """
+    fig, axes = plt.subplots(2, len(sweeps), figsize=(5.2 * len(sweeps), 6.4), sharex="col")
+    for col, (xs, xlabel, circles, ellipses) in enumerate(sweeps):
+        ax, ax_c = axes[0, col], axes[1, col]
+        ax.plot(xs, [100 * (float(r.params.eta) / 1.55 - 1) for r in circles], "ko-", label="eta")
+        sig = np.array([100 * (np.asarray(r.params.sigma_a) / np.asarray(TRUTH.sigma_a) - 1) for r in circles])
         for c, colour in enumerate(("tab:red", "tab:green", "tab:blue")):
-            ax.plot(xs, sig[:, c], mark, color=colour, ms=3, lw=0.8, label=f"sigma_a {'rgb'[c]}")
+            ax.plot(xs, sig[:, c], "s-", color=colour, ms=3, lw=0.8, label=f"sigma_a {'rgb'[c]}")
         ax.axhline(0, color="k", lw=0.5)
-        ax.set_xlabel(xlabel)
         ax.set_ylabel("circular fit - truth (%)")
-        axes[2].semilogy(xs if "aspect" in xlabel else np.asarray(xs) / 90.0 * 0.5 + 0.5, chi, mark,
-                         label="vs aspect" if "aspect" in xlabel else "vs rotation (0..90 deg mapped to 0.5..1)")
-    axes[0].legend(fontsize=7)
-    axes[2].set_ylabel("chi2 / dof of the circular fit")
-    axes[2].axhline(1, color="k", lw=0.5)
-    axes[2].legend(fontsize=7)
+        ax.legend(fontsize=7)
+        ax_c.semilogy(xs, [r.chi2_per_dof for r in circles], "ko-", label="circular fit")
+        pairs = [(x, r.chi2_per_dof) for x, r in zip(xs, ellipses) if r is not None]
+        if pairs:
+            ax_c.semilogy(*zip(*pairs), "D--", color="tab:purple", label="elliptical fit")
+        ax_c.axhline(1, color="k", lw=0.5)
+        ax_c.set_ylabel("chi2 / dof")
+        ax_c.set_xlabel(xlabel)
+        ax_c.legend(fontsize=7)
+    fig.suptitle("Elliptical fibers (3D tracer, model lobes): what a circular fit makes of them")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -160,11 +167,23 @@ def quadrature_table(geometry):
         section = hairjax.Ellipse(ASPECT**-0.5, ASPECT**0.5, None, orientations=n)
         rms, peak = errors(far(TRUTH, wo, wi, order=256, cross_section=section), ref)
         print(f"| random 0.7 | {n} orientations, order 256 (vs 64, order 512) | {rms:.2g} | {peak:.2g} |")
+    # The "lobes" tracer source against the model's reference rule: equal for the circle; for the
+    # ellipse the model's residual lobe (p >= 3) is an approximation, seen far from every lobe.
+    for name, section in (("circle", hairjax.Circle()), ("ellipse 0.7, 30 deg", ellipse())):
+        ref = np.asarray(far(TRUTH, wo, wi, cross_section=section, azimuthal="reference"))
+        traced = hairjax.simulate(TRUTH, geometry, source="reference", roughness="lobes", rays=2048, aperture_deg=0.0,
+                                  noise_relative=1e-12, cross_section=section).value
+        rel = np.abs(np.asarray(traced) / ref - 1)
+        far_off = ref < 1e-3 * ref.max(axis=0)
+        print(f"| {name} | lobe tracer (2048 rays) vs reference rule | {np.sqrt(np.mean(rel**2)):.2g} | "
+              f"{np.max(np.abs(np.asarray(traced) - ref)) / ref.max():.2g} (max relative {rel.max():.2g}; "
+              f"{rel[~far_off].max():.2g} where > 1e-3 of the peak) |")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--accuracy", action="store_true", help="only the table of quadrature and tracer errors")
     args = ap.parse_args()
     os.makedirs(FIGURES, exist_ok=True)
     big = hairjax.scan_geometry(n_phi=24 if args.quick else 48, n_theta=12 if args.quick else 32)
@@ -172,16 +191,18 @@ def main():
     rays_lobes, rays_spreads = (1024, 100_000) if args.quick else (2048, 400_000)
     print(f"jax {jax.__version__}, float64\n")
     quadrature_table(small)
+    if args.accuracy:
+        return
     print(f"\n{big['theta_i'].size} readings x 3 channels per data set\n")
     print(HEAD)
     results = {}
     lobes = simulate(big, "lobes", ellipse(), rays_lobes, seed=11)
     fit(lobes, "tracer (lobes), circle", results)
-    fit(lobes, "tracer (lobes), ellipse", results, cross_section="ellipse", order=256)
+    fit(lobes, "tracer (lobes), ellipse", results, cross_section="ellipse", order=512)
     fit(lobes, "tracer (lobes), random", results, cross_section="random")
     spreads = simulate(big, "spreads", ellipse(), rays_spreads, seed=12)
     fit(spreads, "tracer (spreads), circle", results, aperture_deg=0.5)
-    fit(spreads, "tracer (spreads), ellipse", results, cross_section="ellipse", order=256, aperture_deg=0.5)
+    fit(spreads, "tracer (spreads), ellipse", results, cross_section="ellipse", order=512, aperture_deg=0.5)
     scans_figure(lobes, {"circular": results["tracer (lobes), circle"], "elliptical": results["tracer (lobes), ellipse"]},
                  os.path.join(FIGURES, "fit_shape_scans.png"))
 
@@ -189,17 +210,18 @@ def main():
           f"{small['theta_i'].size} readings; then the elliptical fit of the same data:\n")
     print(HEAD)
     aspects, rotations = (0.55, 0.7, 0.85, 1.0), (0.0, 30.0, 60.0, 90.0)
-    by_aspect, by_rotation = [], []
+    sweeps = [(aspects, "aspect (rotation 30 deg)", [], []), (rotations, "rotation, deg (aspect 0.7)", [], [])]
     for k in aspects:
         d = simulate(small, "lobes", ellipse(k), rays_lobes, seed=21)
-        by_aspect.append(fit(d, f"aspect {k:g}, rotation 30, circle", results))
-        if k < 1:
-            fit(d, f"aspect {k:g}, rotation 30, ellipse", results, cross_section="ellipse", order=256)
+        sweeps[0][2].append(fit(d, f"aspect {k:g}, rotation 30, circle", results))
+        sweeps[0][3].append(None if k == 1 else
+                            fit(d, f"aspect {k:g}, rotation 30, ellipse", results, cross_section="ellipse", order=512))
     for rot in rotations:
         d = simulate(small, "lobes", ellipse(ASPECT, rot), rays_lobes, seed=22)
-        by_rotation.append(fit(d, f"aspect 0.7, rotation {rot:g}, circle", results))
-        fit(d, f"aspect 0.7, rotation {rot:g}, ellipse", results, cross_section="ellipse", order=256)
-    bias_figure(aspects, by_aspect, rotations, by_rotation, os.path.join(FIGURES, "fit_shape_bias.png"))
+        sweeps[1][2].append(fit(d, f"aspect 0.7, rotation {rot:g}, circle", results))
+        sweeps[1][3].append(fit(d, f"aspect 0.7, rotation {rot:g}, ellipse", results, cross_section="ellipse",
+                                order=512))
+    bias_figure(sweeps, os.path.join(FIGURES, "fit_shape_bias.png"))
     print("\nwrote docs/figures/fit_shape_scans.png, docs/figures/fit_shape_bias.png")
 
 

@@ -391,7 +391,8 @@ def build_parser():
     f.add_argument("--loss-scale", type=float, default=3.0, help="soft threshold of the robust loss, in sigmas")
     f.add_argument("--absorption", default="sigma_a", choices=("sigma_a", "melanin"))
     f.add_argument("--wavelengths", default=None, help="nm per channel, for --absorption melanin with spectral channels")
-    f.add_argument("--order", type=int, default=64, help="quadrature nodes over h (default 64)")
+    f.add_argument("--order", type=int, default=64, help="quadrature nodes over h (default 64; an elliptical section needs 256-512, "
+                   "docs/fitting.md §3)")
     f.add_argument("--starts", type=int, default=3, help="solver starts (default 3)")
     f.add_argument("--max-steps", type=int, default=256)
     f.add_argument("--aperture", type=float, default=0.0, help="detector aperture radius to model, degrees (default 0)")

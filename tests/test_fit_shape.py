@@ -161,8 +161,10 @@ GEOMETRY = S.scan_geometry(theta_i_deg=(-30.0, 0.0, 30.0), n_phi=24, n_theta=12)
 
 
 def _model_data(section, seed=3, geometry=GEOMETRY):
+    """2 % noise: the fits below run at order 256, whose quadrature error for this ellipse (0.4 %
+    rms, docs/fitting.md §3) the verdict would flag against 1 % noise."""
     clean = S.model_values(TRUTH, geometry, aperture_deg=0.0, order=1024, cross_section=section)
-    return S.add_noise(clean, geometry=geometry, scale=2.0, seed=seed)
+    return S.add_noise(clean, geometry=geometry, scale=2.0, seed=seed, noise_relative=0.02)
 
 
 def _start(**shape):
@@ -171,7 +173,7 @@ def _start(**shape):
 
 @pytest.mark.slow
 def test_elliptical_fit_recovers_the_shape_from_model_data():
-    """From bcsdf_far data of the equal-area ellipse (aspect 0.7 at 30 deg, 1 % noise) and no
+    """From bcsdf_far data of the equal-area ellipse (aspect 0.7 at 30 deg, 2 % noise) and no
     initial guess: eta within 0.5 %, aspect within 2 %, rotation within 3 deg, trustworthy."""
     d = _model_data(_ellipse())
     r = hairjax.fit(d, cross_section="ellipse", order=256)
@@ -199,12 +201,12 @@ def test_canonical_form_and_the_rig_rotation_column():
 
 @pytest.mark.slow
 def test_the_verdict_tells_a_circular_fit_of_an_elliptical_fiber():
-    """Lobe-tracer data of the ellipse (aspect 0.7, 30 deg; 1 % noise): the circular fit is
-    not trustworthy (chi^2), the elliptical fit is, with eta within 1 %, aspect within 2 %,
-    rotation within 3 deg."""
-    g = S.scan_geometry(theta_i_deg=(-30.0, 0.0, 30.0), n_phi=24, n_theta=12)
-    d = S.simulate(TRUTH, g, source="reference", roughness="lobes", rays=1024, aperture_deg=0.0, scale=2.0, seed=5,
-                   cross_section=_ellipse())
+    """Lobe-tracer data of the ellipse (aspect 0.7, 30 deg; 2 % noise and a floor of 0.1 % of the
+    peak): the circular fit is not trustworthy (chi^2), the elliptical fit is, with eta within
+    1 %, aspect within 2 %, rotation within 3 deg. (The floor: the model's residual lobe of an
+    ellipse is approximate, docs/fitting.md §7, up to 20 % off in readings 1e-5 of the peak.)"""
+    d = S.simulate(TRUTH, GEOMETRY, source="reference", roughness="lobes", rays=1024, aperture_deg=0.0, scale=2.0,
+                   seed=5, noise_relative=0.02, noise_additive=1e-3, cross_section=_ellipse())
     circle = hairjax.fit(d)
     assert not circle.trustworthy and any("chi2/dof" in w for w in circle.warnings)
     ellipse = hairjax.fit(d, cross_section="ellipse", order=256)
@@ -351,7 +353,7 @@ def test_cli_simulate_fit_export_of_an_elliptical_fiber(tmp_path, capsys, monkey
     csv, res = tmp_path / "d.csv", tmp_path / "r.json"
     assert cli.main(["--quiet", "simulate", "--out", str(csv), "--source", "reference", "--roughness", "lobes",
                      "--rays", "512", "--aspect", "0.7", "--rotation-deg", "30", "--rotations", "0,60",
-                     "--theta-i", "-30,30", "--n-phi", "16", "--n-theta", "6", "--scale", "2"]) == 0
+                     "--theta-i=-30,30", "--n-phi", "16", "--n-theta", "6", "--scale", "2"]) == 0
     text = csv.read_text()
     assert '"cross_section": "ellipse", "aspect": 0.7, "rotation_deg": 30.0' in text and ",rotation_deg," in text
     assert cli.main(["--quiet", "fit", str(csv), "--out", str(res), "--cross-section", "ellipse", "--order", "128",

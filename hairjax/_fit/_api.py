@@ -69,7 +69,7 @@ def _check_options(solver, loss, loss_scale, order, p_max, longitudinal, detecto
         int_option(name, v, lo)
     choice_option("longitudinal", longitudinal, LONGITUDINAL)
     choice_option("detector", detector, DETECTORS)
-    for name, v in (("rtol", rtol), ("atol", atol)):
+    for name, v in (("rtol", 1e-5 if rtol is None else rtol), ("atol", atol)):
         if not (isinstance(v, (int, float)) and v > 0):
             raise ValueError(f"{name} must be a number > 0, got {v!r}")
 
@@ -118,6 +118,8 @@ def _prepare(problem_channels, dtype, init, *, free, solver, loss, loss_scale, a
     screen_order = min(order, screen_order)
     screen_opts = ModelOptions(screen_order, p_max, longitudinal, detector, loss, float(loss_scale), cross_section,
                                orientations_for(screen_order))
+    if rtol is None:
+        rtol = 1e-5 if cross_section == "circle" else 1e-6
     cfg = FitSettings(spec, opts, screen_opts, solver, float(rtol), float(atol), max_steps, use_init, init_scale, n_screen,
                   int(screen_samples))
     return cfg, z_start
@@ -141,7 +143,7 @@ def fit(
     screen_samples: int = 1024,
     screen_order: int = 32,
     max_steps: int = 256,
-    rtol: float = 1e-5,
+    rtol: float | None = None,
     atol: float = 1e-7,
     cross_section: str = "circle",
     aperture_deg: float = 0.0,
@@ -172,7 +174,9 @@ def fit(
       screen_samples, screen_order: size of the subsample and quadrature order of the grid search.
       max_steps, rtol, atol: solver limits and tolerances (optimistix's Cauchy test on the
         change of z and of the residuals, in the RMS norm). The step left at the end is
-        measured and reported (``optimality``).
+        measured and reported (``optimality``). rtol None: 1e-5, or 1e-6 for an elliptical
+        section (whose cost is rougher in the parameters: its traced rule's kinks move with
+        them; at 1e-5 an elliptical fit was measured to stop 0.1 standard errors short).
       cross_section: "circle" (default), "ellipse" (the equal-area ellipse
         ``Ellipse(aspect ** -0.5, aspect ** 0.5, rotation)`` at one unknown mounting rotation,
         plus the rows' ``Measurements.rotation``) or "random" (that ellipse in the random
