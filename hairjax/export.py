@@ -1,4 +1,4 @@
-"""Fitted parameters as renderer input: pbrt-v4, Mitsuba 3 and Blender (Cycles, Chiang).
+"""Fitted parameters as renderer input: pbrt-v4, Mitsuba 3 and Blender (Cycles: Chiang, or Huang for an ellipse).
 
 All three renderers implement the model hairjax fits (Chiang et al. 2016 with d'Eon's
 longitudinal lobes) with the same roughness maps, so the numbers carry over with these
@@ -182,34 +182,58 @@ def _blender_melanin(sigma_a):
     }
 
 
+def _section(source):
+    """(kind, aspect, rotation_deg) of a result's cross-section (aspect 1 for the circle)."""
+    from ._fit import FitResult
+    from .io import result_params
+
+    if isinstance(source, FitResult):
+        source = source.to_dict()
+    if not isinstance(source, dict) or source.get("cross_section", "circle") == "circle":
+        return "circle", 1.0, None
+    p = result_params(source)
+    return source["cross_section"], p["aspect"], p.get("rotation_deg")
+
+
 def to_blender(source):
-    """Blender Principled Hair BSDF (Chiang) settings: node properties, inputs and a Python snippet.
+    """Blender Principled Hair BSDF settings: node properties, inputs and a Python snippet.
+
+    A circular result gives the Chiang model (hairjax's own, module doc); an elliptical one
+    (``cross_section`` "ellipse" or "random") gives the Huang model, the only Cycles hair
+    model with an elliptical section (:func:`_huang_inputs`).
 
     Returns a dict with ``model``, ``parametrization``, ``inputs`` (socket name -> value, the
-    sockets the node shows in the Chiang model with the absorption parametrisation;
-    ``Offset`` = -alpha in radians, as Blender's Python API takes angles: module doc),
-    ``offset_deg`` (what Blender's UI shows), an approximate ``melanin`` alternative
-    (Blender's own pigment constants, with its relative error in sigma_a), and ``python``:
-    lines to paste into Blender's Python console, which leave the material in ``mat``.
+    sockets the node shows in that model with the absorption parametrisation; ``Offset`` =
+    -alpha in radians, as Blender's Python API takes angles: module doc), ``offset_deg``
+    (what Blender's UI shows), an approximate ``melanin`` alternative (Blender's own pigment
+    constants, with its relative error in sigma_a), ``notes`` (what the mapping leaves
+    approximate; empty for Chiang) and ``python``: lines to paste into Blender's Python
+    console, which leave the material in ``mat``.
     """
     eta, sigma_a, beta_m, beta_n, alpha_deg, _ = _values(source)
     if len(sigma_a) != 3:
         raise ValueError(f"Blender takes an RGB absorption coefficient; sigma_a has {len(sigma_a)} channels")
-    inputs = {
-        "Absorption Coefficient": [float(s) for s in sigma_a],
-        "IOR": float(eta),
-        "Roughness": float(beta_m),
-        "Radial Roughness": float(beta_n),
-        "Offset": -math.radians(alpha_deg),
-        "Coat": 0.0,
-        "Random Roughness": 0.0,
-    }
+    kind, aspect, rotation_deg = _section(source)
+    if kind == "circle":
+        model, notes = "CHIANG", []
+        inputs = {
+            "Absorption Coefficient": [float(s) for s in sigma_a],
+            "IOR": float(eta),
+            "Roughness": float(beta_m),
+            "Radial Roughness": float(beta_n),
+            "Offset": -math.radians(alpha_deg),
+            "Coat": 0.0,
+            "Random Roughness": 0.0,
+        }
+    else:
+        model = "HUANG"
+        inputs, notes = _huang_inputs(eta, sigma_a, beta_m, beta_n, alpha_deg, kind, aspect, rotation_deg)
     py = [
         "import bpy",
         'mat = bpy.data.materials.new("hairjax_fit")',
         "mat.use_nodes = True",
         'node = mat.node_tree.nodes.new("ShaderNodeBsdfHairPrincipled")',
-        "node.model = 'CHIANG'",
+        f"node.model = '{model}'",
         "node.parametrization = 'ABSORPTION'",
     ]
     for k, v in inputs.items():
@@ -217,14 +241,52 @@ def to_blender(source):
         py.append(f'node.inputs["{k}"].default_value = {val}')
     py.append('out = mat.node_tree.nodes["Material Output"]')
     py.append('mat.node_tree.links.new(node.outputs["BSDF"], out.inputs["Surface"])')
+    py.extend(f"# {n}" for n in notes)
+    scale = 1.0 if kind == "circle" else aspect**-0.5  # sigma_a per the curve radius (module doc)
     return {
-        "model": "CHIANG",
+        "model": model,
         "parametrization": "ABSORPTION",
         "inputs": inputs,
         "offset_deg": -float(alpha_deg),
-        "melanin": _blender_melanin(sigma_a),
+        "melanin": _blender_melanin([s * scale for s in sigma_a]),
+        "notes": notes,
         "python": "\n".join(py),
     }
+
+
+def _huang_inputs(eta, sigma_a, beta_m, beta_n, alpha_deg, kind, aspect, rotation_deg):
+    """Cycles' Huang inputs for an elliptical result, and the notes on what is approximate.
+
+    Exact: ``Aspect Ratio`` = minor / major = the fitted aspect k (<= 1); ``IOR``; ``Offset`` =
+    -alpha (Cycles' Huang setup negates the tilt as its Chiang setup does). The fit's equal-area
+    ellipse (semi-axes k^-1/2 and k^1/2 in units of the equal-area radius) and Cycles' ellipse
+    (semi-major axis = the curve radius) differ in their length unit, so the absorption per
+    curve radius is sigma_a k^-1/2. Approximate: Huang's single microfacet roughness stands for
+    both beta_m and beta_n (it takes beta_m, the longitudinal width; Huang's lobes are
+    microfacet lobes, not Chiang's); the Huang model's R/TT/TRT factors are left at 1.
+    """
+    inputs = {
+        "Absorption Coefficient": [float(s) * aspect**-0.5 for s in sigma_a],
+        "IOR": float(eta),
+        "Roughness": float(beta_m),
+        "Offset": -math.radians(alpha_deg),
+        "Aspect Ratio": float(aspect),
+        "Reflection": 1.0,
+        "Transmission": 1.0,
+        "Secondary Reflection": 1.0,
+        "Random Roughness": 0.0,
+    }
+    notes = [
+        f"Huang model: Roughness = beta_m ({beta_m:.4g}); beta_n ({beta_n:.4g}) has no Huang counterpart.",
+        "Huang's microfacet lobes only approximate the fitted Chiang-style lobes (docs/fitting.md, section 5).",
+        "Absorption Coefficient is per curve radius = semi-major axis: the fitted sigma_a times aspect^-1/2.",
+    ]
+    if kind == "ellipse":
+        notes.append(f"Cycles puts the major axis along the curve normal: turn the normals by the fitted rotation "
+                     f"({rotation_deg:.4g} deg from the rig's y axis toward z) to match the measured orientation.")
+    else:
+        notes.append("Random orientation: leave Cycles' curve normals varying from fiber to fiber.")
+    return inputs, notes
 
 
 def export(source, to: str, *, wavelengths=None) -> str:

@@ -72,6 +72,41 @@ def test_blender_inputs_and_snippet():
     compile(b["python"], "<blender>", "exec")  # valid Python
 
 
+ELLIPTICAL = {
+    "cross_section": "ellipse",
+    "params": dict(RESULT["params"], aspect=0.64, rotation_deg=30.0),
+}
+
+
+@pytest.mark.parametrize("kind", ["ellipse", "random"])
+def test_blender_export_of_an_elliptical_result_is_huang(kind):
+    """An elliptical result exports Cycles' Huang model, the one Cycles model with an elliptical
+    section. Expected values from the two conventions (docs/cross_sections.md, section 4): the
+    fit's equal-area ellipse has semi-axes k^-1/2 and k^1/2, Cycles' semi-major axis is the curve
+    radius and its Aspect Ratio is minor / major, so Aspect Ratio = k = 0.64 and the absorption
+    per curve radius is sigma_a / 0.8; Offset = -alpha as for Chiang."""
+    result = dict(ELLIPTICAL, cross_section=kind)
+    if kind == "random":
+        result["params"] = {k: v for k, v in result["params"].items() if k != "rotation_deg"}
+    b = export.to_blender(result)
+    assert b["model"] == "HUANG" and b["parametrization"] == "ABSORPTION"
+    i = b["inputs"]
+    assert i["Aspect Ratio"] == 0.64
+    np.testing.assert_allclose(i["Absorption Coefficient"], np.array([0.5, 0.9, 1.7]) / 0.8, rtol=1e-12)
+    assert i["IOR"] == 1.56 and i["Roughness"] == 0.24
+    assert i["Offset"] == pytest.approx(-math.radians(2.5))
+    assert "Radial Roughness" not in i and "Coat" not in i  # not shown by the Huang node
+    assert any("beta_n" in n for n in b["notes"])  # the approximate roughness mapping is stated
+    assert any(("rotation" in n) == (kind == "ellipse") for n in b["notes"][3:])
+    assert "node.model = 'HUANG'" in b["python"]
+    compile(b["python"], "<blender>", "exec")
+
+
+def test_blender_export_of_a_circle_is_chiang_without_notes():
+    b = export.to_blender(dict(RESULT, cross_section="circle"))
+    assert b["model"] == "CHIANG" and b["notes"] == []
+
+
 def test_blender_melanin_alternative_reproduces_pigment_absorption():
     """sigma_a made of Blender's own pigment constants maps back to its Melanin and Redness sliders."""
     m_true, red = 0.7, 0.2

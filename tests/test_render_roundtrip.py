@@ -72,6 +72,22 @@ def test_blender_snippet_builds_the_node():
     assert set(export.to_blender({"params": dict(params, scale=1.0)})["inputs"]) <= set(inputs)
 
 
+def test_blender_huang_snippet_builds_the_node():
+    """The snippet exported for an elliptical result runs in Blender 4.5 and leaves a Huang node
+    with the exported Aspect Ratio, absorption per curve radius and Offset (every socket it sets
+    is one the Huang node shows)."""
+    _cycles_or_skip()
+    result = {"cross_section": "random", "params": dict(rc.PARAMS["eta_high"], scale=1.0, aspect=0.7)}
+    b = export.to_blender(result)
+    node = rc.blender_node(export.export(result, "blender"))
+    assert node["model"] == "HUANG" and node["parametrization"] == "ABSORPTION" and node["linked"]
+    inputs = node["inputs"]
+    assert set(b["inputs"]) <= set(inputs)
+    assert inputs["Aspect Ratio"] == pytest.approx(0.7, rel=1e-6)
+    np.testing.assert_allclose(inputs["Absorption Coefficient"], b["inputs"]["Absorption Coefficient"], rtol=1e-6)
+    assert inputs["Offset"] == pytest.approx(-math.radians(rc.PARAMS["eta_high"]["alpha_deg"]), rel=1e-6)
+
+
 # Few samples: these renders resolve differences of about 1-3 % (the experiment resolves 0.1 %).
 TEST_REL_LIMIT = 0.03
 TILTED = ("eta_high", "front")  # alpha = 4 deg
