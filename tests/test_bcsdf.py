@@ -125,7 +125,7 @@ def test_directions_are_read_by_angle_not_length(dtype, tol):
     depend on that length. Expected values (closed form): sin^2 + cos^2 = 1 to rounding, the
     angles of the unit direction, and S of the unit directions (relative ``tol``: a few ulps
     of the angles, times the lobes' slopes; measured 2.6e-6 float32, 4.5e-15 float64). Reading
-    sin theta as the raw w.x, as before 2026-12-18, misses by up to the 1e-3 of the length."""
+    sin theta as the raw w.x would miss by up to the 1e-3 of the length."""
     from hairjax._directions import direction_angles
 
     rng = np.random.default_rng(5)
@@ -178,7 +178,7 @@ def test_marschner_trt_caustic_is_finite():
 @pytest.mark.parametrize("longitudinal", ["exact", "pbrt", "mitsuba"])
 def test_longitudinal_modes_agree_within_two_percent(longitudinal):
     """pbrt's and Mitsuba's I0 approximations stay within ~2 % of the exact Bessel lobe
-    (PHYSICS.md section 4), over beta_m in [0.05, 1] and random directions."""
+    (docs/models.md, "The I0 approximations of pbrt and Mitsuba"), over beta_m in [0.05, 1] and random directions."""
     rng = np.random.default_rng(1)
     wo = jnp.asarray(_direction(rng.uniform(-1.4, 1.4, 4000), rng.uniform(-3, 3, 4000)))
     wi = jnp.asarray(_direction(rng.uniform(-1.4, 1.4, 4000), rng.uniform(-3, 3, 4000)))

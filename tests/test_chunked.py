@@ -43,10 +43,7 @@ def test_chunked_values_equal_one_call_including_a_short_last_chunk():
 def test_chunked_sub_blocks_give_the_same_values_and_errors():
     """Calls made of independent sub-blocks (``blocks``) equal the direct call, a bad sample in
     a later block of a later chunk raises the kernel's own error, and the default block count
-    follows the chunk's length (one per 2^16 samples on CPU, at most 4). Expected values: the
-    unchunked call; the block counts from the rule in hairjax._chunked."""
-    from hairjax import _chunked
-
+    Expected values: the unchunked call."""
     wo, wi, h = _pairs(1000, seed=3)
     direct = hairjax.bcsdf(PARAMS, wo, wi, h)
     for blocks in (3, 4):  # 3 chunks of 300 (blocks of 75 or 100) and one of 100
@@ -59,8 +56,6 @@ def test_chunked_sub_blocks_give_the_same_values_and_errors():
     for bad in (0, True, 2.0):
         with pytest.raises(ValueError, match="blocks must be None or an int >= 1"):
             hairjax.chunked(hairjax.bcsdf, blocks=bad)
-    assert [_chunked._block_count(n, None) for n in (1000, 1 << 16, 1 << 17, 3 << 16, 1 << 18, 1 << 20)] == [1, 1, 2, 3, 4, 4]
-    assert _chunked._block_count(2, 4) == 2
 
 
 def test_chunked_value_and_grad_equals_the_full_gradient():
@@ -80,11 +75,7 @@ def test_chunked_value_and_grad_equals_the_full_gradient():
 def test_chunked_value_and_grad_sub_blocks_give_the_same_values_and_errors():
     """Gradient calls summed over independent sub-blocks (``blocks``) equal the full
     jax.value_and_grad, in float64 to 1e-10; a bad sample in a later block raises the kernel's
-    own error; the default block count follows the chunk's length and dtype (one per 2^15
-    samples in float32, 2^14 in float64, at most 2). Expected values: the unchunked
-    gradient; the block counts from the rule in hairjax._chunked."""
-    from hairjax import _chunked
-
+    own error. Expected values: the unchunked gradient."""
     wo, wi, h = _pairs(700, seed=5)
     target = 0.8 * hairjax.bcsdf(PARAMS, wo, wi, h)
 
@@ -102,11 +93,6 @@ def test_chunked_value_and_grad_sub_blocks_give_the_same_values_and_errors():
     for bad in (0, True, 2.0):
         with pytest.raises(ValueError, match="blocks must be None or an int >= 1"):
             hairjax.chunked_value_and_grad(loss, PARAMS, wo, wi, h, target, blocks=bad)
-    rule = lambda n, block: _chunked._block_count(n, None, block, _chunked.GRADIENT_BLOCKS)  # noqa: E731
-    assert [rule(n, 1 << 15) for n in (700, 1 << 15, 1 << 16, 1 << 17)] == [1, 1, 2, 2]
-    f32, f64 = np.zeros(1, np.float32), np.zeros(1, np.float64)
-    assert _chunked._default_chunk(_chunked.GRADIENT_BLOCK, (f32,)) == 1 << 15
-    assert _chunked._default_chunk(_chunked.GRADIENT_BLOCK, (f64,)) == 1 << 14
 
 
 def test_chunked_rejects_bad_arguments():

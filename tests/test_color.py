@@ -18,7 +18,7 @@ from conftest import rtol_for
 from jax.test_util import check_grads
 
 import hairjax
-from hairjax import _color
+from hairjax import _color, _pigments
 
 PBRT_EU = (0.419, 0.697, 1.37)
 PBRT_PHEO = (0.187, 0.4, 1.05)
@@ -121,8 +121,8 @@ def test_spectral_derived_rgb_vs_pbrt_as_documented():
 def test_blender_constants_are_pbrts_times_one_factor_per_pigment():
     """Blender's constants (Cycles bsdf_principled_hair_sigma_from_concentration) are pbrt's
     per pigment times 1.2073 (eumelanin) and 1.8333 (pheomelanin), to Blender's 3-4 digits."""
-    np.testing.assert_array_equal(_color.BLENDER_EUMELANIN_SIGMA_A, BLENDER_EU)
-    np.testing.assert_array_equal(_color.BLENDER_PHEOMELANIN_SIGMA_A, BLENDER_PHEO)
+    np.testing.assert_array_equal(_pigments.BLENDER_EUMELANIN_SIGMA_A, BLENDER_EU)
+    np.testing.assert_array_equal(_pigments.BLENDER_PHEOMELANIN_SIGMA_A, BLENDER_PHEO)
     np.testing.assert_allclose(np.array(BLENDER_EU) / PBRT_EU, 1.2073, rtol=1.5e-3)
     np.testing.assert_allclose(np.array(BLENDER_PHEO) / PBRT_PHEO, 1.8333, rtol=1.5e-3)
 

@@ -1,7 +1,7 @@
 """hairjax.compat against the peers' own numbers.
 
-- pbrt-v3: its ``Hair.Values`` table (``shared/data/pbrt-v3-hair-values.csv``, described in
-  ``shared/data/README.md``): 140 evaluations of pbrt-v3's float32 ``HairBSDF`` (eta = 1.55,
+- pbrt-v3: its ``Hair.Values`` table (``tests/data/pbrt-v3-hair-values.csv``, described in
+  ``tests/data/README.md``): 140 evaluations of pbrt-v3's float32 ``HairBSDF`` (eta = 1.55,
   alpha = 0, grey sigma_a) of f, Pdf and Sample_f, which pbrt's test checked to 1e-5.
 - Mitsuba 3: the installed ``hair`` plugin through ``tests/peers.py`` (float32, in a child
   process), skipped with the reason and the install hint when it is missing or cannot run
@@ -110,7 +110,7 @@ def test_pbrt_f_and_pdf_match_pbrt_table(pbrt_table, pbrt_ours, dtype):
 
 @needs_csv
 def test_pbrt_exact_bessel_differs_from_pbrt_by_under_two_percent(pbrt_table, pbrt_ours):
-    """With the exact I0 the same rows move by up to ~0.5 % (PHYSICS.md section 4: pbrt's
+    """With the exact I0 the same rows move by up to ~0.5 % (docs/models.md, "The I0 approximations of pbrt and Mitsuba": pbrt's
     series and halved asymptotic correction put f up to ~2 % off); the lower bound checks
     that ``bessel`` is not ignored. Expected values: column f of the table."""
     r = _relative(pbrt_ours["float64"]["f_exact"], pbrt_table["f"])
@@ -285,7 +285,7 @@ def test_mitsuba_gamma_i_quirk_matters():
 @pytest.mark.parametrize("case", range(len(MITSUBA_CASES)))
 def test_mitsuba_exact_bessel_within_two_percent(case):
     """bessel="exact" (d'Eon's lobe, exact I0) vs "mitsuba" (11-term series, halved asymptotic
-    correction): at most 2 % apart (PHYSICS.md section 4). Measured: max 0.55 %."""
+    correction): at most 2 % apart (docs/models.md, "The I0 approximations of pbrt and Mitsuba"). Measured: max 0.55 %."""
     kw = MITSUBA_CASES[case]
     wi, wo = _random_pairs(100 + case, 2000)
     params = _mitsuba_params(kw)
@@ -308,7 +308,7 @@ GRAD_BASE = dict(eta=1.55, sigma_a=(0.2, 0.4, 0.8), beta_m=0.2, alpha_deg=2.0)
 def test_mitsuba_eval_gradients_finite_at_low_beta_n(dtype):
     """d(sum eval)/d(params) is finite and nonzero for beta_n in {0.01, 0.05, 0.1}, in float32
     and float64, including the axial viewers wi = +-y (h and gamma_i undefined, taken as 0).
-    PHYSICS.md section 5, item 9: the logistic normaliser must not overflow there."""
+    docs/stability.md item 9: the logistic normaliser must not overflow there."""
     wi, wo = _random_pairs(11, 256)
     wi[:2] = [[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]
     wi, wo = jnp.asarray(wi, dtype), jnp.asarray(wo, dtype)
@@ -329,7 +329,7 @@ def test_mitsuba_gradients_against_mitsuba_autodiff():
     """Gradients of sum(eval) w.r.t. every parameter vs Mitsuba's own Dr.Jit AD
     (peers.mitsuba_hair_grad, float32) at beta_n in {0.01, 0.05, 0.1}.
 
-    PHYSICS.md section 5, item 9 says Mitsuba's beta_n gradient is NaN for beta_n <= 0.14;
+    docs/stability.md item 9 says Mitsuba's beta_n gradient is NaN for beta_n <= 0.14;
     the installed Mitsuba 3.9.1 / Dr.Jit 1.5.0 gives finite, correct gradients there on these
     inputs (it agrees with central differences of its own eval). The contrast is kept: where
     Mitsuba's gradient is NaN ours must still be finite; where it is finite the two agree.

@@ -3,7 +3,7 @@ their hair samplers: sample weights at sigma_a = 0, the pdf against the sampler,
 goodness-of-fit of sampled directions against the pdf, normalisation, sampled vs uniform
 estimates of an integral, and finiteness of values and gradients at the domain's edges.
 
-Expected values come from the model's own invariants (PHYSICS.md section 4: the bracket
+Expected values come from the model's own invariants (docs/theory.md §8: the bracket
 integrates to 1 at sigma_a = 0, each lobe M_p N_p integrates to 1) and from deterministic
 Gauss-Legendre quadrature over the sphere, dw = d(sin theta) d(phi), which shares no code
 with the sampler.
@@ -88,7 +88,7 @@ def test_weights_are_one_at_zero_absorption_and_pdf_matches(dtype):
     sample returns equals pdf(wo, wi, h).
 
     Expected values: 1, because with the exact lobe the sampler's density is the bracket
-    itself divided by sum_p A_p, which is 1 at sigma_a = 0 (PHYSICS.md section 4).
+    itself divided by sum_p A_p, which is 1 at sigma_a = 0 (docs/theory.md §8).
     """
     params, wo, h, u = _weight_grid(48, seed=1)
     wi, density, weight, density_again = _sample_and_pdf(
@@ -115,7 +115,7 @@ def _sample_pbrt_weights(params, wo, h, u):
 def test_weights_follow_the_model_lobe():
     """With longitudinal="pbrt" the pdf is still the exact lobe's density (pdf(wo, wi, h)) and
     the weight is pbrt's bracket over it: within ~2 % of 1 at sigma_a = 0, not 1 (pbrt's I0
-    is up to ~2 % off, PHYSICS.md section 4). Expected values: hairjax.pdf and
+    is up to ~2 % off, docs/models.md, "The I0 approximations of pbrt and Mitsuba"). Expected values: hairjax.pdf and
     hairjax.bcsdf(longitudinal="pbrt") at the sampled wi."""
     params, wo, h, u = _weight_grid(8, seed=2)
     density, weight, density_again, bracket = (np.asarray(a) for a in _sample_pbrt_weights(params, wo, h, u))
@@ -320,7 +320,7 @@ _edge_value_and_grad = jax.jit(jax.value_and_grad(_edge_loss, has_aux=True))
 def test_sample_finite_with_finite_gradients_at_edges(dtype):
     """wi, pdf, weight and d(wi, pdf, weight)/d(params) are finite at h = +-1, grazing and
     exactly axial wo, beta = 0.01 and 1, sigma_a = 0, u at 0 and 1, in float32 and float64
-    (PHYSICS.md section 5, items 3-7). Expected values: finiteness; pdf >= 0, weight >= 0."""
+    (docs/stability.md items 3-7). Expected values: finiteness; pdf >= 0, weight >= 0."""
     wo, h, u = _edge_inputs()
     wo, h, u = jnp.asarray(wo, dtype), jnp.asarray(h, dtype), jnp.asarray(u, dtype)
     for kw in EDGE_PARAMS:

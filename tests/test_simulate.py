@@ -4,7 +4,7 @@ Expected values: the scan definitions (Marschner et al. 2003 section 3); the mod
 high-accuracy quadrature (``azimuthal="reference"``); energy conservation of the traced
 light (sum of exit densities = 1 at sigma_a = 0, less the energy the tracer reports lost);
 and, for the tracer, the model's far-field azimuthal marginal at zero tilt, where the
-projected 2D formulation is exact (the seed note).
+projected 2D formulation is exact (docs/theory.md §1).
 """
 
 import math
@@ -124,7 +124,7 @@ def test_tracer_readings_conserve_energy():
 def test_tracer_azimuthal_marginal_matches_model_without_tilt():
     """With no mean tilt, the tracer's phi-marginal equals the model's far-field sum_p A_p N_p.
 
-    At alpha = 0 the projected 2D formulation is exact (the seed note); the tracer's tilts
+    At alpha = 0 the projected 2D formulation is exact (docs/theory.md §1); the tracer's tilts
     get a 1 deg spread only so that the histogram is smooth in theta (its effect on the
     phi-marginal is ~0.1 %). Remaining differences: the Monte Carlo error (~1 %). The model
     is evaluated with the light as its incident direction (``wo``), where bcsdf_far is the

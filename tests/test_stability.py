@@ -92,7 +92,7 @@ def test_bcsdf_far_defaults_never_fail(dtype):
 def test_far_default_matches_reference_where_resolved():
     """The default 64-node far field is within 1e-2 of the reference for beta_n >= 0.1.
 
-    Below that the fixed rule aliases (PHYSICS.md section 5, item 8; docs/stability.md
+    Below that the fixed rule aliases (docs/stability.md item 8; docs/stability.md
     maps where); ``hairjax.select_model`` picks a larger order or the reference there.
     """
     wo, wi = _directions()

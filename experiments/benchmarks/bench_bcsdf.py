@@ -222,7 +222,7 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     # The library's gradient chunk: 2^16 float32 pairs per call in two blocks of 2^15, the
     # closed-form adjoint's best block (20-25 % faster than 2^16, ~2x faster than 2^18;
     # bench_gradient_chunks.py, docs/performance.md).
-    grad_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_CHUNK, (wo_j,))
+    grad_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._tuning.GRADIENT_CHUNK, (wo_j,))
     vg = lambda: hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j, chunk=grad_chunk)  # noqa: E731
     t0 = time.perf_counter()
     jax.block_until_ready(vg())
@@ -231,7 +231,7 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     rows.append((f"hairjax chunked[{grad_chunk}] bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g))
     out["chunked closed"] = (t_fwd / n, t_g / n)
     # bcsdf_value_and_grad in calls of the gradient's block size (one block per call).
-    fused_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._chunked.GRADIENT_BLOCK, (wo_j,))
+    fused_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._tuning.GRADIENT_BLOCK, (wo_j,))
     t0 = time.perf_counter()
     jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, fused_chunk))
     tc_g = time.perf_counter() - t0
