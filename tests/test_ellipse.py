@@ -242,7 +242,9 @@ def test_random_orientation_is_the_width_weighted_average():
     does not depend on the frame the directions are given in.
 
     Expected values: the same average formed here from fixed-rotation evaluations at the
-    rotations phi - psi_k.
+    rotations phi - psi_k. Tolerance rtol 1e-10: the library forms the rotation as
+    atan2(sin phi, cos phi) - psi_k, which differs from phi - psi_k by rounding (~1e-16), and
+    a steep lobe amplifies that to ~1e-12 relative (measured 1.03e-12 at one of 3840 values).
     """
     _, _, _, theta, phi, h, eta, sigma_a = _random_cases()
     ones = np.ones(N)
@@ -253,9 +255,9 @@ def test_random_orientation_is_the_width_weighted_average():
     each = np.stack([_lobes(h, theta, eta, sigma_a, hairjax.Ellipse(ones, 0.7 * ones, phi - q), phi)[0] for q in psi])
     want = np.einsum("k,kpnc->pnc", width, each) / width.sum()
     got = np.asarray(_lobes(h, theta, eta, sigma_a, random, phi)[0])
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-15)
     # The same rays from another azimuth of wo (a turned frame): the same values.
-    np.testing.assert_allclose(np.asarray(_lobes(h, theta, eta, sigma_a, random, phi + 1.1)[0]), got, rtol=1e-12,
+    np.testing.assert_allclose(np.asarray(_lobes(h, theta, eta, sigma_a, random, phi + 1.1)[0]), got, rtol=1e-10,
                                atol=1e-15)
 
 

@@ -56,9 +56,7 @@ def _cases():
 
 # Blocks that fail on the pages as they stand, by page and first line: the test expects the
 # failure there (and only there) until the page is mended, then asks for the entry's removal.
-KNOWN_BROKEN = {
-    ("docs/fitting.md", "prob = hairjax.fit_problem(data)"): "uses jax.grad without `import jax`",
-}
+KNOWN_BROKEN = {}
 
 _RUNNER = """
 import json, sys, traceback, warnings
