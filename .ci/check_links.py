@@ -27,8 +27,10 @@ import sys
 ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 # The project's notes outside the repository (spelled so that this line does not match itself).
 FORBIDDEN = re.compile(r"PHYSICS\.md|PERFORMANCE[-]NOTES|STYLE\.md|shared[/]|[/]seeds[/]|seed[ ]note")
-PATH = re.compile(r"(?<![\w/.])((?:docs|experiments|tests|hairjax|\.ci)/[\w./*{},-]*"
-                  r"\.(?:md|py|png|csv|json|txt))")
+PATH = re.compile(
+    r"(?<![\w/.])((?:docs|experiments|tests|hairjax|\.ci)/[\w./*{},-]*"
+    r"\.(?:md|py|png|csv|json|txt))"
+)
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 SECTION = re.compile(r"(docs/\w+\.md)\s+((?:§\d+(?:\s*(?:-|,|and)\s*)?)+)")
 ITEMS = re.compile(r"(docs/stability\.md)\s+items?\s+(\d+)(?:\s*-\s*(\d+))?")

@@ -41,7 +41,9 @@ def pbrt_rows():
         return [("pbrt-v3 table", "not found", "", "", "")]
     rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(path))]
     col = lambda k: jnp.asarray([r[k] for r in rows])  # noqa: E731
-    params = hairjax.HairParams(jnp.full(len(rows), 1.55), col("sigma_a")[:, None], col("beta_m"), col("beta_n"), jnp.zeros(len(rows)))
+    params = hairjax.HairParams(
+        jnp.full(len(rows), 1.55), col("sigma_a")[:, None], col("beta_m"), col("beta_n"), jnp.zeros(len(rows))
+    )
     wo = jnp.stack([col("wo_x"), col("wo_y"), col("wo_z")], -1)
     wi = jnp.stack([col("wi_x"), col("wi_y"), col("wi_z")], -1)
     h = col("h")
@@ -50,8 +52,24 @@ def pbrt_rows():
         f = jax.vmap(lambda p, a, b, c: compat.pbrt_f(p, a, b, c, bessel=bessel))(params, wo, wi, h)[:, 0]
         pdf = jax.vmap(lambda p, a, b, c: compat.pbrt_pdf(p, a, b, c, bessel=bessel))(params, wo, wi, h)
         e_f, e_p = rel(f, col("f")), rel(pdf, col("pdf"))
-        out.append((f"pbrt-v3 value table, f (bessel={bessel})", f"{np.max(e_f):.1e}", f"{np.quantile(e_f, 0.999):.1e}", f"{np.median(e_f):.1e}", f"{len(rows)}"))
-        out.append((f"pbrt-v3 value table, pdf (bessel={bessel})", f"{np.max(e_p):.1e}", f"{np.quantile(e_p, 0.999):.1e}", f"{np.median(e_p):.1e}", f"{len(rows)}"))
+        out.append(
+            (
+                f"pbrt-v3 value table, f (bessel={bessel})",
+                f"{np.max(e_f):.1e}",
+                f"{np.quantile(e_f, 0.999):.1e}",
+                f"{np.median(e_f):.1e}",
+                f"{len(rows)}",
+            )
+        )
+        out.append(
+            (
+                f"pbrt-v3 value table, pdf (bessel={bessel})",
+                f"{np.max(e_p):.1e}",
+                f"{np.quantile(e_p, 0.999):.1e}",
+                f"{np.median(e_p):.1e}",
+                f"{len(rows)}",
+            )
+        )
     return out
 
 
@@ -74,13 +92,25 @@ def mitsuba_rows():
     out = []
     for beta_m, beta_n, alpha_deg in ((0.3, 0.3, 2.0), (0.1, 0.15, -3.0), (0.7, 0.9, 0.0)):
         sigma_a = (0.2, 0.6, 1.4)
-        ref = mitsuba_hair_eval(wi, wo, eta=1.55, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg)
-        params = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg)
+        ref = mitsuba_hair_eval(
+            wi, wo, eta=1.55, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg
+        )
+        params = hairjax.HairParams.from_degrees(
+            eta=1.55, sigma_a=sigma_a, beta_m=beta_m, beta_n=beta_n, alpha_deg=alpha_deg
+        )
         for bessel in ("mitsuba", "exact"):
             val = np.asarray(compat.mitsuba_eval(params, jnp.asarray(wi), jnp.asarray(wo), bessel=bessel))
             big = ref > 1e-4 * ref.max()
             e = rel(val, ref)[big]
-            out.append((f"Mitsuba 3 eval, beta=({beta_m}, {beta_n}), alpha={alpha_deg} deg (bessel={bessel})", f"{np.max(e):.1e}", f"{np.quantile(e, 0.999):.1e}", f"{np.median(e):.1e}", f"{int(big.sum())}"))
+            out.append(
+                (
+                    f"Mitsuba 3 eval, beta=({beta_m}, {beta_n}), alpha={alpha_deg} deg (bessel={bessel})",
+                    f"{np.max(e):.1e}",
+                    f"{np.quantile(e, 0.999):.1e}",
+                    f"{np.median(e):.1e}",
+                    f"{int(big.sum())}",
+                )
+            )
     return out
 
 

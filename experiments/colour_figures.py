@@ -44,8 +44,12 @@ def spectral_vs_pbrt():
     """RGB coefficients from the spectra by spectrum_to_rgb (the small-absorption limit)."""
     derived = np.stack(
         [
-            np.asarray(hairjax.spectrum_to_rgb(hairjax.sigma_a_from_melanin(1.0, 0.0, wavelengths=FINE), FINE)),
-            np.asarray(hairjax.spectrum_to_rgb(hairjax.sigma_a_from_melanin(0.0, 1.0, wavelengths=FINE), FINE)),
+            np.asarray(
+                hairjax.spectrum_to_rgb(hairjax.sigma_a_from_melanin(1.0, 0.0, wavelengths=FINE), FINE)
+            ),
+            np.asarray(
+                hairjax.spectrum_to_rgb(hairjax.sigma_a_from_melanin(0.0, 1.0, wavelengths=FINE), FINE)
+            ),
         ]
     )
     print("\n## Spectral -> RGB coefficients (spectrum_to_rgb of the curves, 360-780 nm at 1 nm) vs pbrt")
@@ -53,7 +57,9 @@ def spectral_vs_pbrt():
     print("|---|---|---|---|---|")
     for i, name in enumerate(("eumelanin", "pheomelanin")):
         for c, ch in enumerate("RGB"):
-            print(f"| {name} | {ch} | {PBRT[i, c]:.3f} | {derived[i, c]:.4f} | {derived[i, c] / PBRT[i, c] - 1:+.2%} |")
+            print(
+                f"| {name} | {ch} | {PBRT[i, c]:.3f} | {derived[i, c]:.4f} | {derived[i, c] / PBRT[i, c] - 1:+.2%} |"
+            )
     return derived
 
 
@@ -67,11 +73,15 @@ def effective_wavelengths():
         pheo = hairjax.sigma_a_from_melanin(0.0, 1.0, wavelengths=lam)
         return (jnp.log(jnp.stack([eu, pheo])) + log_s - jnp.log(PBRT)).ravel()
 
-    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12), jnp.array([0.0, 650.0, 550.0, 450.0]))
+    sol = optx.least_squares(
+        residual, optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12), jnp.array([0.0, 650.0, 550.0, 450.0])
+    )
     x = np.asarray(sol.value)
     rel = np.exp(np.asarray(residual(sol.value, None))) - 1
     print("\n## pbrt's constants as point samples of the same laws")
-    print(f"wavelengths (nm) = {x[1]:.1f}, {x[2]:.1f}, {x[3]:.1f}; scale on top of hairjax's = {np.exp(x[0]):.4f}")
+    print(
+        f"wavelengths (nm) = {x[1]:.1f}, {x[2]:.1f}, {x[3]:.1f}; scale on top of hairjax's = {np.exp(x[0]):.4f}"
+    )
     print("relative residuals (eu R G B, pheo R G B): " + ", ".join(f"{r:+.2%}" for r in rel))
     return x
 
@@ -88,7 +98,12 @@ def concentration_dependence(concentrations=(0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.8
             s = np.full(3, np.nan)
             for ch in range(3):
                 try:
-                    s[ch] = float(hairjax.sigma_a_from_fiber_color(jnp.asarray([min(max(rgb[ch], 1e-9), 1.0)]))[0]) / c
+                    s[ch] = (
+                        float(
+                            hairjax.sigma_a_from_fiber_color(jnp.asarray([min(max(rgb[ch], 1e-9), 1.0)]))[0]
+                        )
+                        / c
+                    )
                 except Exception:  # noqa: BLE001 - below the single fiber's floor
                     pass
             rows.append((pigment, c, rgb, s))
@@ -115,7 +130,9 @@ def spectrum_to_rgb_error():
     rng = np.random.default_rng(0)
     worst = 0.0
     for wl in (WL31, np.arange(360.0, 781.0, 5.0), FINE, np.arange(420.0, 681.0, 7.5)):
-        spectra = np.concatenate([rng.uniform(0, 1, (64, wl.size)), 0.5 + 0.5 * np.sin(np.outer(np.arange(1, 9), wl / 50.0))])
+        spectra = np.concatenate(
+            [rng.uniform(0, 1, (64, wl.size)), 0.5 + 0.5 * np.sin(np.outer(np.arange(1, 9), wl / 50.0))]
+        )
         shape = colour.SpectralShape(wl[0], wl[-1], wl[1] - wl[0])
         cmfs, d65 = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"], colour.SDS_ILLUMINANTS["D65"]
         with warnings.catch_warnings():
@@ -123,8 +140,12 @@ def spectrum_to_rgb_error():
             xyz = colour.sd_to_XYZ(spectra, cmfs, d65, method="Integration", shape=shape)
             white = colour.sd_to_XYZ(np.ones(wl.size), cmfs, d65, method="Integration", shape=shape)
         ref = colour.XYZ_to_RGB(xyz / 100, "sRGB") / colour.XYZ_to_RGB(white / 100, "sRGB")
-        worst = max(worst, float(np.max(np.abs(np.asarray(hairjax.spectrum_to_rgb(jnp.asarray(spectra), wl)) - ref))))
-    print(f"\nspectrum_to_rgb vs colour-science sd_to_XYZ/XYZ_to_RGB: max abs difference {worst:.1e} (4 grids, 72 spectra each)")
+        worst = max(
+            worst, float(np.max(np.abs(np.asarray(hairjax.spectrum_to_rgb(jnp.asarray(spectra), wl)) - ref)))
+        )
+    print(
+        f"\nspectrum_to_rgb vs colour-science sd_to_XYZ/XYZ_to_RGB: max abs difference {worst:.1e} (4 grids, 72 spectra each)"
+    )
     return worst
 
 
@@ -137,8 +158,18 @@ def round_trips():
         chiang = float(jnp.max(jnp.abs(back / c - 1)))
         target = jnp.asarray(np.linspace(0.11, 1.0, 90), dtype)[:, None] * jnp.ones(3, dtype)
         sigma = hairjax.sigma_a_from_fiber_color(target)
-        fiber = float(jnp.max(jnp.abs(hairjax.fiber_albedo(hairjax.HairParams(eta=jnp.asarray(1.55, dtype), sigma_a=sigma)) / target - 1)))
-        print(f"{jnp.dtype(dtype).name}: Chiang colour -> sigma_a -> colour {chiang:.1e}; single fiber colour -> sigma_a -> colour {fiber:.1e}")
+        fiber = float(
+            jnp.max(
+                jnp.abs(
+                    hairjax.fiber_albedo(hairjax.HairParams(eta=jnp.asarray(1.55, dtype), sigma_a=sigma))
+                    / target
+                    - 1
+                )
+            )
+        )
+        print(
+            f"{jnp.dtype(dtype).name}: Chiang colour -> sigma_a -> colour {chiang:.1e}; single fiber colour -> sigma_a -> colour {fiber:.1e}"
+        )
 
 
 def chiang_vs_fiber_table():
@@ -171,7 +202,9 @@ def fig_concentration(rows):
             ax.semilogx(cs, s[:, ch], "o-", color=col, label=f"{'RGB'[ch]}: via one fiber's colour")
             ax.axhline(PBRT[pigment, ch], color=col, ls=":", lw=1)
         ax.set_xlabel("concentration")
-        ax.set_title(("eumelanin", "pheomelanin")[pigment] + ": RGB sigma_a per unit concentration", fontsize=9)
+        ax.set_title(
+            ("eumelanin", "pheomelanin")[pigment] + ": RGB sigma_a per unit concentration", fontsize=9
+        )
         ax.set_facecolor("0.2")
     axes[0].set_ylabel("sigma_rgb / c  (dotted: pbrt)")
     axes[0].legend(fontsize=7)
@@ -179,17 +212,35 @@ def fig_concentration(rows):
 
 
 def fig_lobes():
-    brown = hairjax.HairParams.from_degrees(sigma_a=hairjax.sigma_a_from_melanin(1.3, 0.2), beta_m=0.3, beta_n=0.3, alpha_deg=2.0)
+    brown = hairjax.HairParams.from_degrees(
+        sigma_a=hairjax.sigma_a_from_melanin(1.3, 0.2), beta_m=0.3, beta_n=0.3, alpha_deg=2.0
+    )
     blonde_sig = hairjax.sigma_a_from_melanin(0.25, 0.15, wavelengths=WL31)
     blonde = hairjax.HairParams.from_degrees(sigma_a=blonde_sig, beta_m=0.25, beta_n=0.3, alpha_deg=2.0)
-    for name, fn, theta in (("azimuthal", plot.azimuthal_lobes, 0.3), ("longitudinal", plot.longitudinal_lobes, 0.5)):
+    for name, fn, theta in (
+        ("azimuthal", plot.azimuthal_lobes, 0.3),
+        ("longitudinal", plot.longitudinal_lobes, 0.5),
+    ):
         fig = plt.figure(figsize=(11, 11))
         fn(brown, theta, ax=fig.add_subplot(221, projection="polar"))
         fn(brown, theta, ax=fig.add_subplot(222, projection="polar"), mode="lobes", rscale="sqrt")
         fn(blonde, theta, ax=fig.add_subplot(223, projection="polar"), wavelengths=WL31)
-        fn(blonde, theta, ax=fig.add_subplot(224, projection="polar"), wavelengths=WL31, mode="lobes", rscale="sqrt")
-        fig.text(0.5, 0.995, "top: brown (eumelanin 1.3, pheomelanin 0.2), RGB; bottom: blonde (0.25, 0.15), 31 wavelengths",
-                 ha="center", va="top", fontsize=10)
+        fn(
+            blonde,
+            theta,
+            ax=fig.add_subplot(224, projection="polar"),
+            wavelengths=WL31,
+            mode="lobes",
+            rscale="sqrt",
+        )
+        fig.text(
+            0.5,
+            0.995,
+            "top: brown (eumelanin 1.3, pheomelanin 0.2), RGB; bottom: blonde (0.25, 0.15), 31 wavelengths",
+            ha="center",
+            va="top",
+            fontsize=10,
+        )
         fig.tight_layout(rect=(0, 0, 1, 0.98))
         save(fig, f"colour_lobes_{name}.png")
 
@@ -213,9 +264,25 @@ def fig_sigma_from_color():
     c = np.linspace(0.11, 1.0, 200)
     fig, ax = plt.subplots(figsize=(7, 4))
     for b in (0.2, 0.3, 0.5, 0.8):
-        ax.semilogy(c, np.asarray(hairjax.sigma_a_from_color(jnp.asarray(c)[:, None], b))[:, 0], label=f"Chiang 2016, beta_n = {b}")
-    ax.semilogy(c, np.asarray(hairjax.sigma_a_from_fiber_color(jnp.asarray(c)[:, None]))[:, 0], "k", lw=2.5, label="single fiber (eta 1.55, uniform light)")
-    ax.semilogy(c, np.asarray(hairjax.sigma_a_from_fiber_color(jnp.asarray(c)[:, None], theta=0.0))[:, 0], "k--", lw=1.5, label="single fiber, normal incidence")
+        ax.semilogy(
+            c,
+            np.asarray(hairjax.sigma_a_from_color(jnp.asarray(c)[:, None], b))[:, 0],
+            label=f"Chiang 2016, beta_n = {b}",
+        )
+    ax.semilogy(
+        c,
+        np.asarray(hairjax.sigma_a_from_fiber_color(jnp.asarray(c)[:, None]))[:, 0],
+        "k",
+        lw=2.5,
+        label="single fiber (eta 1.55, uniform light)",
+    )
+    ax.semilogy(
+        c,
+        np.asarray(hairjax.sigma_a_from_fiber_color(jnp.asarray(c)[:, None], theta=0.0))[:, 0],
+        "k--",
+        lw=1.5,
+        label="single fiber, normal incidence",
+    )
     ax.set_xlabel("target colour (one channel, linear)")
     ax.set_ylabel("sigma_a per unit radius")
     ax.set_ylim(1e-4, 30)
@@ -233,7 +300,9 @@ def main():
     spectrum_to_rgb_error()
     round_trips()
     chiang_vs_fiber_table()
-    print(f"\nBlender / pbrt constants: eumelanin {np.array([0.506, 0.841, 1.653]) / PBRT[0]}, pheomelanin {np.array([0.343, 0.733, 1.924]) / PBRT[1]}")
+    print(
+        f"\nBlender / pbrt constants: eumelanin {np.array([0.506, 0.841, 1.653]) / PBRT[0]}, pheomelanin {np.array([0.343, 0.733, 1.924]) / PBRT[1]}"
+    )
     fig_melanin_spectra(lam)
     fig_concentration(rows)
     fig_lobes()

@@ -37,7 +37,8 @@ def _far(params, section, phi_o=0.0, azimuthal="reference", order=64):
     wo = _direction(THETA_O, phi_o)
     wi = _direction(-THETA_O, phi_o + PHI)
     value = jax.jit(hairjax.bcsdf_far, static_argnames=("azimuthal", "order"))(
-        params, wo, wi, cross_section=section, azimuthal=azimuthal, order=order)
+        params, wo, wi, cross_section=section, azimuthal=azimuthal, order=order
+    )
     return np.asarray(value)[:, 0]
 
 
@@ -45,8 +46,11 @@ def lobes_figure():
     """The far field of a light fiber against aspect, at two orientations and at random."""
     params = hairjax.HairParams(eta=1.55, sigma_a=0.25, beta_m=0.15, beta_n=0.15, alpha=0.0)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
-    for ax, rotation, title in zip(axes, (0.0, 0.5 * np.pi, None), ("a axis toward the light", "b axis toward the light",
-                                                                     "random orientation")):
+    for ax, rotation, title in zip(
+        axes,
+        (0.0, 0.5 * np.pi, None),
+        ("a axis toward the light", "b axis toward the light", "random orientation"),
+    ):
         for aspect in (1.0, 0.85, 0.7, 0.5):
             section = hairjax.Ellipse(1.0 / np.sqrt(aspect), np.sqrt(aspect), rotation)
             ax.plot(np.degrees(PHI), _far(params, section), label=f"aspect {aspect}")
@@ -70,14 +74,25 @@ def caustics_figure():
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for ax, aspect in zip(axes, (0.85, 0.6)):
         psi = -rotations
-        paths = traced_paths(jnp.asarray(1.55), jnp.asarray([0.0]), jnp.asarray(np.cos(THETA_O)),
-                             Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))), 1.0, aspect,
-                             p_max=3, order=16, panels=64)
-        trt = convolve(paths, jnp.broadcast_to(jnp.asarray(PHI), (rotations.size, PHI.size)),
-                       azimuthal_scale(jnp.asarray(0.05)), detector="logistic")[2]
+        paths = traced_paths(
+            jnp.asarray(1.55),
+            jnp.asarray([0.0]),
+            jnp.asarray(np.cos(THETA_O)),
+            Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))),
+            1.0,
+            aspect,
+            p_max=3,
+            order=16,
+            panels=64,
+        )
+        trt = convolve(
+            paths,
+            jnp.broadcast_to(jnp.asarray(PHI), (rotations.size, PHI.size)),
+            azimuthal_scale(jnp.asarray(0.05)),
+            detector="logistic",
+        )[2]
         image = np.log10(np.maximum(np.asarray(trt)[..., 0], 1e-4))
-        ax.imshow(image, origin="lower", aspect="auto", cmap="magma",
-                  extent=[-180, 180, 0, 180])
+        ax.imshow(image, origin="lower", aspect="auto", cmap="magma", extent=[-180, 180, 0, 180])
         ax.set_title(f"TRT lobe, aspect {aspect} (log10 N_TRT A_TRT)")
         ax.set_xlabel("phi_i - phi_o (deg)")
         ax.set_ylabel("rotation of the ellipse relative to the light (deg)")
@@ -103,8 +118,10 @@ def marschner_figure():
             ax.semilogy(np.degrees(PHI), circle_exact, ":", color="grey", label="circle (exact)")
             ax.set_title(f"aspect {aspect}, rotation {np.degrees(rotation):.0f} deg")
             l1 = lambda a, b: np.sum(np.abs(a - b)) / np.sum(np.abs(b))  # noqa: E731
-            print(f"  aspect {aspect}, rotation {np.degrees(rotation):3.0f} deg: eta* {l1(approx, exact):.3f}, "
-                  f"circle {l1(circle_exact, exact):.3f} (Marschner's own circle vs exact circle {l1(circle, circle_exact):.3f})")
+            print(
+                f"  aspect {aspect}, rotation {np.degrees(rotation):3.0f} deg: eta* {l1(approx, exact):.3f}, "
+                f"circle {l1(circle_exact, exact):.3f} (Marschner's own circle vs exact circle {l1(circle, circle_exact):.3f})"
+            )
             ax.set_ylim(1e-3, None)
     axes[0][0].legend()
     for ax in axes[1]:
@@ -124,13 +141,27 @@ def tracer_figure():
     s = float(azimuthal_scale(0.05))
     rng = np.random.default_rng(20261219)
     h = rng.uniform(-1.0, 1.0, n)
-    res = reference.trace_all(_direction(THETA_O, phi_o - rotation) * np.ones((n, 1)), h, eta, sigma, 3,
-                              shape=reference.Ellipse(1.0, aspect))
+    res = reference.trace_all(
+        _direction(THETA_O, phi_o - rotation) * np.ones((n, 1)),
+        h,
+        eta,
+        sigma,
+        3,
+        shape=reference.Ellipse(1.0, aspect),
+    )
     edges = np.radians(np.arange(-180, 181, 2))
     psi = phi_o - rotation
-    paths = traced_paths(jnp.asarray(eta), jnp.asarray([sigma]), jnp.asarray(np.cos(THETA_O)),
-                         Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))), 1.0, aspect, p_max=3, order=16,
-                         panels=256)
+    paths = traced_paths(
+        jnp.asarray(eta),
+        jnp.asarray([sigma]),
+        jnp.asarray(np.cos(THETA_O)),
+        Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))),
+        1.0,
+        aspect,
+        p_max=3,
+        order=16,
+        panels=256,
+    )
     lobes = convolve(paths, jnp.asarray(PHI), jnp.asarray(s), detector="logistic")
     fig, ax = plt.subplots(figsize=(8, 4))
     lo, hi = 1.0 / (1.0 + np.exp(np.pi / s)), 1.0 / (1.0 + np.exp(-np.pi / s))
@@ -139,9 +170,14 @@ def tracer_figure():
         spread = reference.wrap_angle(res.phi_diff[p] - s * np.log(1.0 / y - 1.0))
         weight = np.where(res.tir[p], 0.0, res.throughput[p])
         counts = np.histogram(spread, bins=edges, weights=weight)[0] / (n * np.diff(edges))
-        line, = ax.semilogy(np.degrees(PHI), np.asarray(lobes[p])[:, 0], label=f"{name}: far-field kernel")
-        ax.semilogy(np.degrees(0.5 * (edges[1:] + edges[:-1])), counts, ".", color=line.get_color(),
-                    label=f"{name}: 3D tracer, {n:.0e} rays")
+        (line,) = ax.semilogy(np.degrees(PHI), np.asarray(lobes[p])[:, 0], label=f"{name}: far-field kernel")
+        ax.semilogy(
+            np.degrees(0.5 * (edges[1:] + edges[:-1])),
+            counts,
+            ".",
+            color=line.get_color(),
+            label=f"{name}: 3D tracer, {n:.0e} rays",
+        )
     ax.set_ylim(1e-3, None)
     ax.set_xlabel("phi_i - phi_o (deg)")
     ax.set_ylabel("N_p A_p (per radian)")
@@ -162,13 +198,17 @@ def circle_figure():
     wo, wi = _direction(theta_o, phi_o), _direction(theta_i, phi_i)
     far = jax.jit(hairjax.bcsdf_far)
     fig, ax = plt.subplots(figsize=(7, 4))
-    print("\nlargest difference of the far field from the equal-area circle's, relative to the circle's peak:")
+    print(
+        "\nlargest difference of the far field from the equal-area circle's, relative to the circle's peak:"
+    )
     for beta in (0.15, 0.3, 0.5):
         params = hairjax.HairParams(eta=1.55, sigma_a=[0.2, 0.4, 0.8], beta_m=beta, beta_n=beta, alpha=0.03)
         circle = np.asarray(far(params, wo, wi))
         row = []
         for aspect in aspects:
-            value = np.asarray(far(params, wo, wi, cross_section=hairjax.Ellipse(aspect ** -0.5, aspect ** 0.5, None)))
+            value = np.asarray(
+                far(params, wo, wi, cross_section=hairjax.Ellipse(aspect**-0.5, aspect**0.5, None))
+            )
             row.append(np.max(np.abs(value - circle)) / circle.max())
         ax.semilogy(aspects, np.maximum(row, 1e-16), "o-", label=f"beta_m = beta_n = {beta}")
         print(f"  beta {beta}: " + ", ".join(f"{k}: {e:.2g}" for k, e in zip(aspects, row)))
@@ -183,8 +223,13 @@ def circle_figure():
 
 def main(argv):
     only = set(argv[1:])
-    for name, fn in (("lobes", lobes_figure), ("caustics", caustics_figure), ("marschner", marschner_figure),
-                     ("tracer", tracer_figure), ("circle", circle_figure)):
+    for name, fn in (
+        ("lobes", lobes_figure),
+        ("caustics", caustics_figure),
+        ("marschner", marschner_figure),
+        ("tracer", tracer_figure),
+        ("circle", circle_figure),
+    ):
         if not only or name in only:
             fn()
             print(f"wrote docs/figures/cross_sections_{name}.png")

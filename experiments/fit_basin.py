@@ -84,8 +84,13 @@ SLICES = {
     "B": ("beta_n", (0.05, 0.9), False, "sigma_factor", (0.1, 10.0), True),
     "C": ("eta", (1.2, 2.2), False, "alpha_deg", (-6.0, 10.0), False),
 }
-LABEL = {"eta": "eta_0", "beta_m": "beta_m_0", "beta_n": "beta_n_0", "sigma_factor": "sigma_a_0 / sigma_a (true)",
-         "alpha_deg": "alpha_0 (deg)"}
+LABEL = {
+    "eta": "eta_0",
+    "beta_m": "beta_m_0",
+    "beta_n": "beta_n_0",
+    "sigma_factor": "sigma_a_0 / sigma_a (true)",
+    "alpha_deg": "alpha_0 (deg)",
+}
 TRUE_AXIS = {"eta": 1.55, "beta_m": 0.3, "beta_n": 0.3, "sigma_factor": 1.0, "alpha_deg": 2.0}
 METHODS = {
     "fit": "hairjax.fit(problem, init, starts=1)",
@@ -94,13 +99,23 @@ METHODS = {
 
 
 def truth_params():
-    return hairjax.HairParams.from_degrees(**{k: (tuple(v) if k == "sigma_a" else v) for k, v in TRUE.items()})
+    return hairjax.HairParams.from_degrees(
+        **{k: (tuple(v) if k == "sigma_a" else v) for k, v in TRUE.items()}
+    )
 
 
 def make_data(noise_additive):
     geometry = hairjax.scan_geometry()
-    return hairjax.simulate(truth_params(), geometry, source="model", scale=SCALE, noise_relative=NOISE,
-                            noise_additive=noise_additive, aperture_deg=0.0, seed=SEED)
+    return hairjax.simulate(
+        truth_params(),
+        geometry,
+        source="model",
+        scale=SCALE,
+        noise_relative=NOISE,
+        noise_additive=noise_additive,
+        aperture_deg=0.0,
+        seed=SEED,
+    )
 
 
 def axis_values(lo, hi, n, log):
@@ -108,8 +123,13 @@ def axis_values(lo, hi, n, log):
 
 
 def init_for(xname, x, yname, y):
-    init = {"eta": TRUE["eta"], "sigma_a": SIGMA_TRUE.copy(), "beta_m": TRUE["beta_m"], "beta_n": TRUE["beta_n"],
-            "alpha_deg": TRUE["alpha_deg"]}
+    init = {
+        "eta": TRUE["eta"],
+        "sigma_a": SIGMA_TRUE.copy(),
+        "beta_m": TRUE["beta_m"],
+        "beta_n": TRUE["beta_n"],
+        "alpha_deg": TRUE["alpha_deg"],
+    }
     for name, v in ((xname, x), (yname, y)):
         if name == "sigma_factor":
             init["sigma_a"] = SIGMA_TRUE * v
@@ -141,8 +161,14 @@ def make_cost(data):
 
 
 def answer_from_fit(r):
-    a = {"eta": float(r.params.eta), "sigma_a": np.asarray(r.params.sigma_a, float), "beta_m": float(r.params.beta_m),
-         "beta_n": float(r.params.beta_n), "alpha": float(r.params.alpha), "scale": float(r.scale)}
+    a = {
+        "eta": float(r.params.eta),
+        "sigma_a": np.asarray(r.params.sigma_a, float),
+        "beta_m": float(r.params.beta_m),
+        "beta_n": float(r.params.beta_n),
+        "alpha": float(r.params.alpha),
+        "scale": float(r.scale),
+    }
     a["steps"] = int(r.starts[0][1]) + int(r.steps)  # stage 1 (subsample) + stage 2 (all data)
     a["result"] = r.result
     a["success"] = bool(r.converged)
@@ -151,14 +177,30 @@ def answer_from_fit(r):
     return a
 
 
-RESULT_NAMES = {0: "successful", 1: "max_steps_reached", 2: "singular", 3: "breakdown", 4: "stagnation", 5: "conlim",
-                6: "nonfinite_input", 7: "nonlinear_max_steps_reached", 8: "nonlinear_divergence", 9: "nonfinite"}
+RESULT_NAMES = {
+    0: "successful",
+    1: "max_steps_reached",
+    2: "singular",
+    3: "breakdown",
+    4: "stagnation",
+    5: "conlim",
+    6: "nonfinite_input",
+    7: "nonlinear_max_steps_reached",
+    8: "nonlinear_divergence",
+    9: "nonfinite",
+}
 
 
 def answer_from_solve(o, names=RESULT_NAMES):
     o = jax.device_get(o)
-    a = {"eta": float(o["eta"]), "sigma_a": np.asarray(o["sigma_a"], float), "beta_m": float(o["beta_m"]),
-         "beta_n": float(o["beta_n"]), "alpha": float(o["alpha"]), "scale": float(o["scale"])}
+    a = {
+        "eta": float(o["eta"]),
+        "sigma_a": np.asarray(o["sigma_a"], float),
+        "beta_m": float(o["beta_m"]),
+        "beta_n": float(o["beta_n"]),
+        "alpha": float(o["alpha"]),
+        "scale": float(o["scale"]),
+    }
     a["steps"] = int(o["steps"])
     a["result"] = names.get(int(o["result"]), str(int(o["result"])))
     a["success"] = int(o["result"]) == 0
@@ -168,7 +210,10 @@ def answer_from_solve(o, names=RESULT_NAMES):
 
 
 def finite(a):
-    return all(np.all(np.isfinite(np.asarray(a[k], float))) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha", "scale"))
+    return all(
+        np.all(np.isfinite(np.asarray(a[k], float)))
+        for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha", "scale")
+    )
 
 
 def at_truth(a):
@@ -193,8 +238,10 @@ def classify(a):
 
 def describe(a):
     ratio = ", ".join(f"{x:.3g}" for x in np.asarray(a["sigma_a"]) / SIGMA_TRUE)
-    return (f"eta {a['eta']:.4g}, sigma_a / true ({ratio}), beta_m {a['beta_m']:.3g}, "
-            f"beta_n {a['beta_n']:.3g}, alpha {math.degrees(a['alpha']):.3g} deg, scale {a['scale']:.3g}")
+    return (
+        f"eta {a['eta']:.4g}, sigma_a / true ({ratio}), beta_m {a['beta_m']:.3g}, "
+        f"beta_n {a['beta_n']:.3g}, alpha {math.degrees(a['alpha']):.3g} deg, scale {a['scale']:.3g}"
+    )
 
 
 def end_state(a):
@@ -221,7 +268,9 @@ def run_dataset(key, n, t_start):
     data = make_data(NOISE_MODELS[key][1])
     problem = hairjax.fit_problem(data)
     cost_of, start_scale = make_cost(data)
-    print(f"[{key}] {NOISE_MODELS[key][0]}: {data.num_samples} samples x {data.value.shape[1]} channels, seed {SEED}")
+    print(
+        f"[{key}] {NOISE_MODELS[key][0]}: {data.num_samples} samples x {data.value.shape[1]} channels, seed {SEED}"
+    )
 
     # The library default on the same data (grid screen + multi-start); the second call is warm.
     t = time.perf_counter()
@@ -232,16 +281,35 @@ def run_dataset(key, n, t_start):
     t_warm = time.perf_counter() - t
     d_ans = answer_from_fit(default)
     d_ans["cost"] = cost_of(d_ans)
-    truth_ans = {"eta": TRUE["eta"], "sigma_a": SIGMA_TRUE, "beta_m": TRUE["beta_m"], "beta_n": TRUE["beta_n"],
-                 "alpha": math.radians(TRUE["alpha_deg"]), "scale": SCALE}
-    info = {"key": key, "data": data, "default": default, "d_ans": d_ans, "d_ok": at_truth(d_ans),
-            "best_cost": d_ans["cost"], "true_cost": cost_of(truth_ans), "t_first": t_first, "t_warm": t_warm}
-    print(f"[{key}] default fit: {'reaches' if info['d_ok'] else 'does NOT reach'} the truth; {describe(d_ans)}; cost "
-          f"{info['best_cost']:.6g} (at the true parameters {info['true_cost']:.6g}); converged {default.converged}, "
-          f"trustworthy {default.trustworthy}; {t_warm:.2f} s warm ({t_first:.1f} s first call)")
+    truth_ans = {
+        "eta": TRUE["eta"],
+        "sigma_a": SIGMA_TRUE,
+        "beta_m": TRUE["beta_m"],
+        "beta_n": TRUE["beta_n"],
+        "alpha": math.radians(TRUE["alpha_deg"]),
+        "scale": SCALE,
+    }
+    info = {
+        "key": key,
+        "data": data,
+        "default": default,
+        "d_ans": d_ans,
+        "d_ok": at_truth(d_ans),
+        "best_cost": d_ans["cost"],
+        "true_cost": cost_of(truth_ans),
+        "t_first": t_first,
+        "t_warm": t_warm,
+    }
+    print(
+        f"[{key}] default fit: {'reaches' if info['d_ok'] else 'does NOT reach'} the truth; {describe(d_ans)}; cost "
+        f"{info['best_cost']:.6g} (at the true parameters {info['true_cost']:.6g}); converged {default.converged}, "
+        f"trustworthy {default.trustworthy}; {t_warm:.2f} s warm ({t_first:.1f} s first call)"
+    )
     # The scale the fit starts from (solved linearly) along slice A's beta_m_0 axis, eta_0 at the truth.
-    info["start_scales"] = [(float(b), start_scale({**truth_ans, "beta_m": float(b)}))
-                            for b in axis_values(*SLICES["A"][4], n, False)]
+    info["start_scales"] = [
+        (float(b), start_scale({**truth_ans, "beta_m": float(b)}))
+        for b in axis_values(*SLICES["A"][4], n, False)
+    ]
 
     results, t_methods = {}, {}
     for method in METHODS:
@@ -269,7 +337,9 @@ def run_dataset(key, n, t_start):
 
     # Consistency: the library's own cost equals the recomputed one; truth answers are one minimum.
     all_ans = [a for v in results.values() for a in v["grid"].ravel()]
-    lib = [(a["lib_cost"], a["cost"]) for a in all_ans if a["lib_cost"] is not None and math.isfinite(a["cost"])]
+    lib = [
+        (a["lib_cost"], a["cost"]) for a in all_ans if a["lib_cost"] is not None and math.isfinite(a["cost"])
+    ]
     info["cost_dev"] = max(abs(lc / c - 1) for lc, c in lib) if lib else float("nan")
     se = default.stderr
     spread = 0.0
@@ -277,31 +347,44 @@ def run_dataset(key, n, t_start):
         if a["cls"] == "truth":
             for k in ("eta", "beta_m", "beta_n", "alpha", "scale"):
                 spread = max(spread, abs(a[k] - d_ans[k]) / float(se[k]))
-            spread = max(spread, float(np.max(np.abs(a["sigma_a"] - d_ans["sigma_a"]) / np.asarray(se["sigma_a"]))))
+            spread = max(
+                spread, float(np.max(np.abs(a["sigma_a"] - d_ans["sigma_a"]) / np.asarray(se["sigma_a"])))
+            )
     info["spread"] = spread
     return info, results
 
 
 def make_table(n, infos, results, total):
-    lines = [f"Fit convergence basin ({n} x {n} grids per slice; `python experiments/fit_basin.py"
-             f"{' --quick' if n == 5 else ''}`).", ""]
+    lines = [
+        f"Fit convergence basin ({n} x {n} grids per slice; `python experiments/fit_basin.py"
+        f"{' --quick' if n == 5 else ''}`).",
+        "",
+    ]
     d0 = infos[0]["data"]
-    lines.append(f"Data: brown hair (eta 1.55, sigma_a = sigma_a_from_melanin(1.3) = "
-                 f"({', '.join(f'{s:.3f}' for s in SIGMA_TRUE)}), beta_m 0.3, beta_n 0.3, alpha 2 deg, scale 2.5), "
-                 f"scan_geometry() defaults ({d0.num_samples} samples x 3 channels, {d0.num_samples * 3} readings), "
-                 f"model data, seed {SEED}, point detector; two noise models:")
+    lines.append(
+        f"Data: brown hair (eta 1.55, sigma_a = sigma_a_from_melanin(1.3) = "
+        f"({', '.join(f'{s:.3f}' for s in SIGMA_TRUE)}), beta_m 0.3, beta_n 0.3, alpha 2 deg, scale 2.5), "
+        f"scan_geometry() defaults ({d0.num_samples} samples x 3 channels, {d0.num_samples * 3} readings), "
+        f"model data, seed {SEED}, point detector; two noise models:"
+    )
     lines.append("")
     for info in infos:
         key = info["key"]
-        lines.append(f"- `{key}`: {NOISE_MODELS[key][0]}; cost of the global minimum {info['best_cost']:.1f} (at the true "
-                     f"parameters {info['true_cost']:.1f}).")
+        lines.append(
+            f"- `{key}`: {NOISE_MODELS[key][0]}; cost of the global minimum {info['best_cost']:.1f} (at the true "
+            f"parameters {info['true_cost']:.1f})."
+        )
     lines.append("")
-    lines.append(f"Truth: |d eta| < {TOL_ETA}, every other parameter within {TOL_REL:.0%} (tilt within 0.1 deg). "
-                 "Elsewhere: finite, solver reports success, not at the truth. Failed: non-finite or the solver did "
-                 "not report success. d cost: against the global minimum. Other parameters start at the truth; "
-                 "the scale is solved linearly at the start.")
+    lines.append(
+        f"Truth: |d eta| < {TOL_ETA}, every other parameter within {TOL_REL:.0%} (tilt within 0.1 deg). "
+        "Elsewhere: finite, solver reports success, not at the truth. Failed: non-finite or the solver did "
+        "not report success. d cost: against the global minimum. Other parameters start at the truth; "
+        "the scale is solved linearly at the start."
+    )
     lines.append("")
-    lines.append("| noise | method | slice (x by y) | truth | elsewhere | failed | median steps (all / truth) | worst start -> end |")
+    lines.append(
+        "| noise | method | slice (x by y) | truth | elsewhere | failed | median steps (all / truth) | worst start -> end |"
+    )
     lines.append("|---|---|---|---|---|---|---|---|")
     best = {info["key"]: info["best_cost"] for info in infos}
     for (key, method, sl), v in results.items():
@@ -311,16 +394,22 @@ def make_table(n, infos, results, total):
         steps_all = np.median([a["steps"] for a in g])
         st = [a["steps"] for a in g if a["cls"] == "truth"]
         steps_truth = f"{np.median(st):.0f}" if st else "-"
-        worst = max(g, key=lambda a: (CLASSES.index(a["cls"]), a["cost"] if math.isfinite(a["cost"]) else math.inf))
+        worst = max(
+            g, key=lambda a: (CLASSES.index(a["cls"]), a["cost"] if math.isfinite(a["cost"]) else math.inf)
+        )
         dc = worst["cost"] - best[key]
         dcs = f"d cost {dc:+.3g}" if math.isfinite(dc) else "cost non-finite"
-        worst_s = (f"({fmt_init(xn, worst['init'][0], yn, worst['init'][1])}) -> {worst['cls']}: {describe(worst)}; "
-                   f"{dcs}; {worst['result']}, {worst['steps']} steps")
+        worst_s = (
+            f"({fmt_init(xn, worst['init'][0], yn, worst['init'][1])}) -> {worst['cls']}: {describe(worst)}; "
+            f"{dcs}; {worst['result']}, {worst['steps']} steps"
+        )
         if worst["trustworthy"] is not None:
             worst_s += f"; converged {worst['success']}, trustworthy {worst['trustworthy']}"
-        lines.append(f"| `{key}` | `{method}` | {sl}: {LABEL[xn].split(' ')[0]} x {LABEL[yn].split(' ')[0]} | "
-                     f"{frac['truth']:.0%} | {frac['elsewhere']:.0%} | {frac['failed']:.0%} | "
-                     f"{steps_all:.0f} / {steps_truth} | {worst_s} |")
+        lines.append(
+            f"| `{key}` | `{method}` | {sl}: {LABEL[xn].split(' ')[0]} x {LABEL[yn].split(' ')[0]} | "
+            f"{frac['truth']:.0%} | {frac['elsewhere']:.0%} | {frac['failed']:.0%} | "
+            f"{steps_all:.0f} / {steps_truth} | {worst_s} |"
+        )
     lines.append("")
     lines.append("Where the starts that missed the truth ended (count over all slices):")
     lines.append("")
@@ -340,28 +429,41 @@ def make_table(n, infos, results, total):
             for name, grp in sorted(groups.items(), key=lambda kv: -len(kv[1])):
                 dcs = [a["cost"] - best[key] for a in grp if math.isfinite(a["cost"])]
                 rng = f"{min(dcs):.3g} to {max(dcs):.3g}" if dcs else "-"
-                lines.append(f"| `{key}` | `{method}` | {name} | {sum(a['cls'] == 'elsewhere' for a in grp)} | "
-                             f"{sum(a['cls'] == 'failed' for a in grp)} | {rng} |")
+                lines.append(
+                    f"| `{key}` | `{method}` | {name} | {sum(a['cls'] == 'elsewhere' for a in grp)} | "
+                    f"{sum(a['cls'] == 'failed' for a in grp)} | {rng} |"
+                )
     lines.append("")
     for info in infos:
         key, default, d_ans = info["key"], info["default"], info["d_ans"]
-        wrong = [a for (k, m, _), v in results.items() if (k, m) == (key, "fit") for a in v["grid"].ravel()
-                 if a["cls"] != "truth"]
+        wrong = [
+            a
+            for (k, m, _), v in results.items()
+            if (k, m) == (key, "fit")
+            for a in v["grid"].ravel()
+            if a["cls"] != "truth"
+        ]
         flagged = sum((not a["success"]) or (not a["trustworthy"]) for a in wrong)
         scales = ", ".join(f"{b:.3g}: {s:.2g}" for b, s in info["start_scales"])
-        lines.append(f"- `{key}`: library default `hairjax.fit(problem)` (grid screen + 3 starts) "
-                     f"{'reaches the truth' if info['d_ok'] else 'does NOT reach the truth'} ({describe(d_ans)}; "
-                     f"converged {default.converged}, trustworthy {default.trustworthy}; {info['t_warm']:.2f} s warm). "
-                     f"`fit` answers not at the truth: {len(wrong)}, flagged by the library (converged False or "
-                     f"trustworthy False): {flagged}. Truth-class answers agree with the default fit to "
-                     f"{info['spread']:.2g} standard errors (one minimum); the library's cost equals the recomputed "
-                     f"one to {info['cost_dev']:.1e}. Start scale (solved linearly, true 2.5) by beta_m_0 at the "
-                     f"other true values: {scales}.")
-    per = ", ".join(f"`{m}` {sum(i['t_methods'][m] for i in infos) / (len(infos) * len(SLICES) * n * n):.2f} s"
-                    for m in METHODS)
+        lines.append(
+            f"- `{key}`: library default `hairjax.fit(problem)` (grid screen + 3 starts) "
+            f"{'reaches the truth' if info['d_ok'] else 'does NOT reach the truth'} ({describe(d_ans)}; "
+            f"converged {default.converged}, trustworthy {default.trustworthy}; {info['t_warm']:.2f} s warm). "
+            f"`fit` answers not at the truth: {len(wrong)}, flagged by the library (converged False or "
+            f"trustworthy False): {flagged}. Truth-class answers agree with the default fit to "
+            f"{info['spread']:.2g} standard errors (one minimum); the library's cost equals the recomputed "
+            f"one to {info['cost_dev']:.1e}. Start scale (solved linearly, true 2.5) by beta_m_0 at the "
+            f"other true values: {scales}."
+        )
+    per = ", ".join(
+        f"`{m}` {sum(i['t_methods'][m] for i in infos) / (len(infos) * len(SLICES) * n * n):.2f} s"
+        for m in METHODS
+    )
     lines.append("")
-    lines.append(f"Time: {total:.0f} s in all on this 2-core CPU VM (shared); mean per start {per} (the first call "
-                 "of each includes compilation).")
+    lines.append(
+        f"Time: {total:.0f} s in all on this 2-core CPU VM (shared); mean per start {per} (the first call "
+        "of each includes compilation)."
+    )
     return "\n".join(lines)
 
 
@@ -388,11 +490,26 @@ def run(n, outdir, json_path=None):
         rows = []
         for (key, method, sl), v in results.items():
             for a in v["grid"].ravel():
-                rows.append({"noise": key, "method": method, "slice": sl, "init": list(a["init"]), "class": a["cls"],
-                             "eta": a["eta"], "sigma_a": [float(x) for x in a["sigma_a"]], "beta_m": a["beta_m"],
-                             "beta_n": a["beta_n"], "alpha_deg": math.degrees(a["alpha"]), "scale": a["scale"],
-                             "cost": a["cost"], "steps": a["steps"], "result": a["result"],
-                             "trustworthy": a["trustworthy"], "seconds": a["seconds"]})
+                rows.append(
+                    {
+                        "noise": key,
+                        "method": method,
+                        "slice": sl,
+                        "init": list(a["init"]),
+                        "class": a["cls"],
+                        "eta": a["eta"],
+                        "sigma_a": [float(x) for x in a["sigma_a"]],
+                        "beta_m": a["beta_m"],
+                        "beta_n": a["beta_n"],
+                        "alpha_deg": math.degrees(a["alpha"]),
+                        "scale": a["scale"],
+                        "cost": a["cost"],
+                        "steps": a["steps"],
+                        "result": a["result"],
+                        "trustworthy": a["trustworthy"],
+                        "seconds": a["seconds"],
+                    }
+                )
         best = {i["key"]: {"best_cost": i["best_cost"], "true_cost": i["true_cost"]} for i in infos}
         with open(json_path, "w") as f:
             json.dump({"costs": best, "starts": rows}, f, indent=1)
@@ -419,7 +536,9 @@ def plot(results, path, mode):
     cmap = ListedColormap([COLORS[c] for c in CLASSES])
     rows = [(k, m) for k in NOISE_MODELS for m in METHODS]
     slices = list(SLICES)
-    fig, axes = plt.subplots(len(rows), len(slices), figsize=(4.6 * len(slices), 3.7 * len(rows) + 0.8), squeeze=False)
+    fig, axes = plt.subplots(
+        len(rows), len(slices), figsize=(4.6 * len(slices), 3.7 * len(rows) + 0.8), squeeze=False
+    )
     for i, (k, m) in enumerate(rows):
         for j, sl in enumerate(slices):
             ax = axes[i, j]
@@ -427,8 +546,16 @@ def plot(results, path, mode):
             v = results[(k, m, sl)]
             xs, ys, g = v["xs"], v["ys"], v["grid"]
             code = np.vectorize(lambda a: CLASSES.index(a["cls"]))(g).astype(float)
-            ax.pcolormesh(_edges(xs, xlog), _edges(ys, ylog), code, cmap=cmap, vmin=-0.5, vmax=2.5, edgecolors="w",
-                          linewidth=0.5)
+            ax.pcolormesh(
+                _edges(xs, xlog),
+                _edges(ys, ylog),
+                code,
+                cmap=cmap,
+                vmin=-0.5,
+                vmax=2.5,
+                edgecolors="w",
+                linewidth=0.5,
+            )
             fs = 7 if len(xs) <= 5 else 5.5
             for iy, y in enumerate(ys):
                 for ix, x in enumerate(xs):
@@ -441,13 +568,25 @@ def plot(results, path, mode):
             ax.set_xlabel(LABEL[xn])
             ax.set_ylabel(LABEL[yn])
             ax.set_title(f"{m}, noise {k}, slice {sl}", fontsize=9)
-    handles = [Patch(color=COLORS[c], label={"truth": "converged to the truth", "elsewhere": "converged elsewhere (local minimum, plateau)",
-                                              "failed": "failed (not converged / non-finite)"}[c]) for c in CLASSES]
+    handles = [
+        Patch(
+            color=COLORS[c],
+            label={
+                "truth": "converged to the truth",
+                "elsewhere": "converged elsewhere (local minimum, plateau)",
+                "failed": "failed (not converged / non-finite)",
+            }[c],
+        )
+        for c in CLASSES
+    ]
     handles.append(plt.Line2D([], [], marker="*", ms=12, mfc="w", mec="k", ls="none", label="truth"))
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.suptitle(f"Fit convergence basin: single starts from a grid of initial guesses ({mode}); number = solver steps; "
-                 "other parameters start at the truth\nnoise rel: 1 % relative; floor: 1 % relative + 0.1 % of the "
-                 "channel peak", fontsize=10)
+    fig.suptitle(
+        f"Fit convergence basin: single starts from a grid of initial guesses ({mode}); number = solver steps; "
+        "other parameters start at the truth\nnoise rel: 1 % relative; floor: 1 % relative + 0.1 % of the "
+        "channel peak",
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0.025, 1, 0.97))
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -456,7 +595,9 @@ def plot(results, path, mode):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="5 x 5 grids (default 9 x 9)")
-    ap.add_argument("--outdir", default=FIG, help="where to write the figure and the table (default docs/figures)")
+    ap.add_argument(
+        "--outdir", default=FIG, help="where to write the figure and the table (default docs/figures)"
+    )
     ap.add_argument("--json", default=None, help="also write every start and its end to this JSON file")
     args = ap.parse_args()
     run(5 if args.quick else 9, args.outdir, args.json)

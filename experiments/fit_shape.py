@@ -42,21 +42,26 @@ import numpy as np  # noqa: E402
 
 import hairjax  # noqa: E402
 
-TRUTH = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5)
+TRUTH = hairjax.HairParams.from_degrees(
+    eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5
+)
 SCALE, ASPECT, ROTATION_DEG = 2.0, 0.7, 30.0
 FIGURES = os.path.join(os.path.dirname(__file__), "..", "docs", "figures")
 
 
 def ellipse(aspect=ASPECT, rotation_deg=ROTATION_DEG):
-    return hairjax.Ellipse(aspect**-0.5, aspect**0.5, None if rotation_deg is None else math.radians(rotation_deg))
+    return hairjax.Ellipse(
+        aspect**-0.5, aspect**0.5, None if rotation_deg is None else math.radians(rotation_deg)
+    )
 
 
 def simulate(geometry, roughness, section, rays, seed):
     """1 % noise plus a floor of 0.1 % of each channel's peak (what the fit assumes without sigma)."""
     noise = dict(noise_relative=0.01, noise_additive=0.001, scale=SCALE, seed=seed, cross_section=section)
     if roughness == "lobes":
-        return hairjax.simulate(TRUTH, geometry, source="reference", roughness="lobes", rays=rays, aperture_deg=0.0,
-                                **noise)
+        return hairjax.simulate(
+            TRUTH, geometry, source="reference", roughness="lobes", rays=rays, aperture_deg=0.0, **noise
+        )
     return hairjax.simulate(TRUTH, geometry, source="reference", rays=rays, aperture_deg=0.5, **noise)
 
 
@@ -64,14 +69,18 @@ def row(label, r, seconds):
     sig = np.asarray(r.params.sigma_a) / np.asarray(TRUTH.sigma_a) - 1.0
     shape = "" if r.aspect is None else f"{r.aspect:.4f}"
     rot = "" if r.rotation is None else f"{math.degrees(r.rotation):.2f}"
-    return (f"| {label} | {100 * (float(r.params.eta) / 1.55 - 1):+.2f} | "
-            f"{' / '.join(f'{100 * x:+.1f}' for x in sig)} | {float(r.params.beta_m):.3f} | {float(r.params.beta_n):.3f} | "
-            f"{math.degrees(float(r.params.alpha)):.2f} | {shape} | {rot} | {r.chi2_per_dof:.3g} | "
-            f"{'yes' if r.trustworthy else 'no'} | {seconds:.0f} |")
+    return (
+        f"| {label} | {100 * (float(r.params.eta) / 1.55 - 1):+.2f} | "
+        f"{' / '.join(f'{100 * x:+.1f}' for x in sig)} | {float(r.params.beta_m):.3f} | {float(r.params.beta_n):.3f} | "
+        f"{math.degrees(float(r.params.alpha)):.2f} | {shape} | {rot} | {r.chi2_per_dof:.3g} | "
+        f"{'yes' if r.trustworthy else 'no'} | {seconds:.0f} |"
+    )
 
 
-HEAD = ("| data, fit | eta off % | sigma_a off % (r / g / b) | beta_m | beta_n | tilt deg | aspect | rotation deg | "
-        "chi2/dof | trustworthy | fit s |\n|---|---|---|---|---|---|---|---|---|---|---|")
+HEAD = (
+    "| data, fit | eta off % | sigma_a off % (r / g / b) | beta_m | beta_n | tilt deg | aspect | rotation deg | "
+    "chi2/dof | trustworthy | fit s |\n|---|---|---|---|---|---|---|---|---|---|---|"
+)
 
 
 def fit(data, label, results, **kw):
@@ -98,10 +107,18 @@ def scans_figure(data, fits, path):
         for c, colour in enumerate(colours):
             v = np.asarray(data.value)[sel, c]
             s = np.asarray(data.sigma)[sel, c]
-            ax.plot(po[sel], v, ".", color=colour, ms=4, label=f"data {data.channels[c]}" if col == 0 else None)
+            ax.plot(
+                po[sel], v, ".", color=colour, ms=4, label=f"data {data.channels[c]}" if col == 0 else None
+            )
             for (name, r), style in zip(fits.items(), ("--", "-")):
-                ax.plot(po[sel], r.model[sel, c], style, color=colour, lw=1,
-                        label=f"{name} fit" if (col == 0 and c == 0) else None)
+                ax.plot(
+                    po[sel],
+                    r.model[sel, c],
+                    style,
+                    color=colour,
+                    lw=1,
+                    label=f"{name} fit" if (col == 0 and c == 0) else None,
+                )
                 ax_r.plot(po[sel], (r.model[sel, c] - v) / s, style, color=colour, lw=0.8)
         ax.set_yscale("log")
         ax.set_title(f"theta_i = {t:g} deg, on the cone")
@@ -111,7 +128,9 @@ def scans_figure(data, fits, path):
     axes[0, 0].set_ylabel("reading")
     axes[1, 0].set_ylabel("(fit - data) / sigma")
     axes[0, 0].legend(fontsize=7, ncol=2)
-    fig.suptitle("Elliptical fiber (aspect 0.7, 30 deg) from the 3D tracer: circular (dashed) and elliptical (solid) fits")
+    fig.suptitle(
+        "Elliptical fiber (aspect 0.7, 30 deg) from the 3D tracer: circular (dashed) and elliptical (solid) fits"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -126,7 +145,9 @@ def bias_figure(sweeps, path):
     for col, (xs, xlabel, circles, ellipses) in enumerate(sweeps):
         ax, ax_c = axes[0, col], axes[1, col]
         ax.plot(xs, [100 * (float(r.params.eta) / 1.55 - 1) for r in circles], "ko-", label="eta")
-        sig = np.array([100 * (np.asarray(r.params.sigma_a) / np.asarray(TRUTH.sigma_a) - 1) for r in circles])
+        sig = np.array(
+            [100 * (np.asarray(r.params.sigma_a) / np.asarray(TRUTH.sigma_a) - 1) for r in circles]
+        )
         for c, colour in enumerate(("tab:red", "tab:green", "tab:blue")):
             ax.plot(xs, sig[:, c], "s-", color=colour, ms=3, lw=0.8, label=f"sigma_a {'rgb'[c]}")
         ax.axhline(0, color="k", lw=0.5)
@@ -162,7 +183,13 @@ def quadrature_table(geometry):
         for order in (32, 64, 128, 256, 512):
             rms, peak = errors(far(TRUTH, wo, wi, cross_section=section, order=order), ref)
             print(f"| {name} | order {order} | {rms:.2g} | {peak:.2g} |")
-    ref = far(TRUTH, wo, wi, order=512, cross_section=hairjax.Ellipse(ASPECT**-0.5, ASPECT**0.5, None, orientations=64))
+    ref = far(
+        TRUTH,
+        wo,
+        wi,
+        order=512,
+        cross_section=hairjax.Ellipse(ASPECT**-0.5, ASPECT**0.5, None, orientations=64),
+    )
     for n in (8, 16, 32):
         section = hairjax.Ellipse(ASPECT**-0.5, ASPECT**0.5, None, orientations=n)
         rms, peak = errors(far(TRUTH, wo, wi, order=256, cross_section=section), ref)
@@ -171,13 +198,23 @@ def quadrature_table(geometry):
     # ellipse the model's residual lobe (p >= 3) is an approximation, seen far from every lobe.
     for name, section in (("circle", hairjax.Circle()), ("ellipse 0.7, 30 deg", ellipse())):
         ref = np.asarray(far(TRUTH, wo, wi, cross_section=section, azimuthal="reference"))
-        traced = hairjax.simulate(TRUTH, geometry, source="reference", roughness="lobes", rays=2048, aperture_deg=0.0,
-                                  noise_relative=1e-12, cross_section=section).value
+        traced = hairjax.simulate(
+            TRUTH,
+            geometry,
+            source="reference",
+            roughness="lobes",
+            rays=2048,
+            aperture_deg=0.0,
+            noise_relative=1e-12,
+            cross_section=section,
+        ).value
         rel = np.abs(np.asarray(traced) / ref - 1)
         far_off = ref < 1e-3 * ref.max(axis=0)
-        print(f"| {name} | lobe tracer (2048 rays) vs reference rule | {np.sqrt(np.mean(rel**2)):.2g} | "
-              f"{np.max(np.abs(np.asarray(traced) - ref)) / ref.max():.2g} (max relative {rel.max():.2g}; "
-              f"{rel[~far_off].max():.2g} where > 1e-3 of the peak) |")
+        print(
+            f"| {name} | lobe tracer (2048 rays) vs reference rule | {np.sqrt(np.mean(rel**2)):.2g} | "
+            f"{np.max(np.abs(np.asarray(traced) - ref)) / ref.max():.2g} (max relative {rel.max():.2g}; "
+            f"{rel[~far_off].max():.2g} where > 1e-3 of the peak) |"
+        )
 
 
 def main():
@@ -203,24 +240,36 @@ def main():
     spreads = simulate(big, "spreads", ellipse(), rays_spreads, seed=12)
     fit(spreads, "tracer (spreads), circle", results, aperture_deg=0.5)
     fit(spreads, "tracer (spreads), ellipse", results, cross_section="ellipse", order=512, aperture_deg=0.5)
-    scans_figure(lobes, {"circular": results["tracer (lobes), circle"], "elliptical": results["tracer (lobes), ellipse"]},
-                 os.path.join(FIGURES, "fit_shape_scans.png"))
+    scans_figure(
+        lobes,
+        {"circular": results["tracer (lobes), circle"], "elliptical": results["tracer (lobes), ellipse"]},
+        os.path.join(FIGURES, "fit_shape_scans.png"),
+    )
 
-    print("\nThe circular fit's bias, tracer (lobes) data of "
-          f"{small['theta_i'].size} readings; then the elliptical fit of the same data:\n")
+    print(
+        "\nThe circular fit's bias, tracer (lobes) data of "
+        f"{small['theta_i'].size} readings; then the elliptical fit of the same data:\n"
+    )
     print(HEAD)
     aspects, rotations = (0.55, 0.7, 0.85, 1.0), (0.0, 30.0, 60.0, 90.0)
-    sweeps = [(aspects, "aspect (rotation 30 deg)", [], []), (rotations, "rotation, deg (aspect 0.7)", [], [])]
+    sweeps = [
+        (aspects, "aspect (rotation 30 deg)", [], []),
+        (rotations, "rotation, deg (aspect 0.7)", [], []),
+    ]
     for k in aspects:
         d = simulate(small, "lobes", ellipse(k), rays_lobes, seed=21)
         sweeps[0][2].append(fit(d, f"aspect {k:g}, rotation 30, circle", results))
-        sweeps[0][3].append(None if k == 1 else
-                            fit(d, f"aspect {k:g}, rotation 30, ellipse", results, cross_section="ellipse", order=512))
+        sweeps[0][3].append(
+            None
+            if k == 1
+            else fit(d, f"aspect {k:g}, rotation 30, ellipse", results, cross_section="ellipse", order=512)
+        )
     for rot in rotations:
         d = simulate(small, "lobes", ellipse(ASPECT, rot), rays_lobes, seed=22)
         sweeps[1][2].append(fit(d, f"aspect 0.7, rotation {rot:g}, circle", results))
-        sweeps[1][3].append(fit(d, f"aspect 0.7, rotation {rot:g}, ellipse", results, cross_section="ellipse",
-                                order=512))
+        sweeps[1][3].append(
+            fit(d, f"aspect 0.7, rotation {rot:g}, ellipse", results, cross_section="ellipse", order=512)
+        )
     bias_figure(sweeps, os.path.join(FIGURES, "fit_shape_bias.png"))
     print("\nwrote docs/figures/fit_shape_scans.png, docs/figures/fit_shape_bias.png")
 

@@ -25,7 +25,9 @@ OUT = os.path.join(os.path.dirname(__file__), "..", "docs", "figures")
 
 def direction(theta, phi):
     theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
-    return jnp.asarray(np.stack([np.sin(theta), np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], -1))
+    return jnp.asarray(
+        np.stack([np.sin(theta), np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], -1)
+    )
 
 
 def azimuthal_methods():
@@ -67,7 +69,12 @@ def longitudinal():
         v = float(longitudinal_variance(beta_m))
         for mode, style in (("exact", "-"), ("pbrt", ":")):
             m = mp(v, np.sin(theta_i), np.cos(theta_i), np.sin(theta_o), np.cos(theta_o), bessel=mode)
-            ax.plot(np.degrees(theta_i), np.asarray(m), f"C{k}{style}", label=f"beta_m={beta_m} ({mode})" if mode == "exact" or k == 0 else None)
+            ax.plot(
+                np.degrees(theta_i),
+                np.asarray(m),
+                f"C{k}{style}",
+                label=f"beta_m={beta_m} ({mode})" if mode == "exact" or k == 0 else None,
+            )
     ax.set_yscale("log")
     ax.set_ylim(1e-3, 30)
     ax.set_xlabel("theta_i [deg] (theta_o = 30 deg; specular at -30)")
@@ -103,7 +110,10 @@ def convergence():
     for k, beta_n in enumerate((0.1, 0.3, 0.6)):
         params = hairjax.HairParams(1.55, [0.3, 0.6, 1.2], 0.3, beta_n, 0.03)
         ref = hairjax.bcsdf_far(params, wo, wi, azimuthal="reference")
-        errs = [float(jnp.max(jnp.abs(hairjax.bcsdf_far(params, wo, wi, order=n) - ref)) / jnp.max(ref)) for n in orders]
+        errs = [
+            float(jnp.max(jnp.abs(hairjax.bcsdf_far(params, wo, wi, order=n) - ref)) / jnp.max(ref))
+            for n in orders
+        ]
         rows.append((beta_n, errs))
         ax.semilogy(orders, np.maximum(errs, 1e-17), f"C{k}o-", label=f"beta_n = {beta_n}")
     ax.set_xlabel("Gauss-Legendre nodes in gamma_i")

@@ -82,7 +82,9 @@ def pairs(n, seed):
 
 
 def params(d, dt):
-    return hairjax.HairParams(*(jnp.asarray(d[k], dt) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha")))
+    return hairjax.HairParams(
+        *(jnp.asarray(d[k], dt) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha"))
+    )
 
 
 def fn_for(field, kw):
@@ -95,7 +97,10 @@ def measure(field, variants):
     wo, wi, h = pairs(512, 0)
     ref_kw = dict(azimuthal="reference") if field == "far" else {}
     ref_fn = fn_for(field, ref_kw)
-    refs = {k: np.asarray(ref_fn(params(d, jnp.float64), jnp.asarray(wo), jnp.asarray(wi), jnp.asarray(h))) for k, d in PARAM_SETS.items()}
+    refs = {
+        k: np.asarray(ref_fn(params(d, jnp.float64), jnp.asarray(wo), jnp.asarray(wi), jnp.asarray(h)))
+        for k, d in PARAM_SETS.items()
+    }
     two, twi, th = pairs(1 << 15, 1)
     rows = []
     for name, (kw, dt) in variants.items():
@@ -115,7 +120,10 @@ def measure(field, variants):
             ts.append(time.perf_counter() - t0)
         ns = float(np.median(ts)) / len(two) * 1e9
         rows.append((name, float(np.max(errs)), float(np.median(errs)), ns))
-        print(f"{field:4s} {name:<34s} max err {rows[-1][1]:9.2e}  median {rows[-1][2]:9.2e}  {ns:9.1f} ns/eval", flush=True)
+        print(
+            f"{field:4s} {name:<34s} max err {rows[-1][1]:9.2e}  median {rows[-1][2]:9.2e}  {ns:9.1f} ns/eval",
+            flush=True,
+        )
     return rows
 
 
@@ -123,7 +131,9 @@ def pareto_front(rows):
     """Indices of rows not dominated in (time, max error)."""
     front = []
     for i, (_, e, _, t) in enumerate(rows):
-        if not any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for j, (_, e2, _, t2) in enumerate(rows) if j != i):
+        if not any(
+            (t2 <= t and e2 <= e) and (t2 < t or e2 < e) for j, (_, e2, _, t2) in enumerate(rows) if j != i
+        ):
             front.append(i)
     return sorted(front, key=lambda i: rows[i][3])
 
@@ -140,7 +150,13 @@ def plot(field, rows, path):
     for i, (name, e, _, t) in enumerate(rows):
         ax.scatter(t, max(e, floor_err), c="C3" if i in front else "C0", s=22)
         ax.annotate(name, (t, max(e, floor_err)), fontsize=5.5, xytext=(3, 2), textcoords="offset points")
-    ax.plot([rows[i][3] for i in front], [max(rows[i][1], floor_err) for i in front], "C3--", lw=1, label="Pareto front")
+    ax.plot(
+        [rows[i][3] for i in front],
+        [max(rows[i][1], floor_err) for i in front],
+        "C3--",
+        lw=1,
+        label="Pareto front",
+    )
     ax.axhline(1e-2, color="grey", lw=0.7, ls=":", label="1e-2")
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -160,11 +176,19 @@ def main():
         rows = measure(field, variants)
         plot(field, rows, os.path.join(FIG, f"pareto_{field}.png"))
         front = set(pareto_front(rows))
-        record[field] = [{"variant": name, "max_error": e, "median_error": m, "ns_per_eval": t,
-                          "pareto": i in front} for i, (name, e, m, t) in enumerate(rows)]
-        lines += [f"\n### {field} field\n", "| variant | max error | median error | ns/eval | Pareto |", "|---|---|---|---|---|"]
+        record[field] = [
+            {"variant": name, "max_error": e, "median_error": m, "ns_per_eval": t, "pareto": i in front}
+            for i, (name, e, m, t) in enumerate(rows)
+        ]
+        lines += [
+            f"\n### {field} field\n",
+            "| variant | max error | median error | ns/eval | Pareto |",
+            "|---|---|---|---|---|",
+        ]
         for i, (name, e, m, t) in enumerate(sorted(rows, key=lambda r: r[3])):
-            lines.append(f"| {name} | {e:.2e} | {m:.2e} | {t:.1f} | {'*' if rows.index((name, e, m, t)) in front else ''} |")
+            lines.append(
+                f"| {name} | {e:.2e} | {m:.2e} | {t:.1f} | {'*' if rows.index((name, e, m, t)) in front else ''} |"
+            )
     with open(os.path.join(FIG, "pareto_table.md"), "w") as fh:
         fh.write("<!-- written by experiments/pareto.py -->\n" + "\n".join(lines) + "\n")
     print("\n".join(lines))

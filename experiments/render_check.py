@@ -509,7 +509,9 @@ def model_function(renderer, *, bessel, aspect=None):
 
     longitudinal = "exact" if bessel == "exact" else {"mitsuba": "mitsuba", "cycles": "pbrt"}[renderer]
     section = _section(aspect)
-    return jax.jit(lambda p, wo, wi, h: hairjax.bcsdf(p, wo, wi, h, longitudinal=longitudinal, cross_section=section))
+    return jax.jit(
+        lambda p, wo, wi, h: hairjax.bcsdf(p, wo, wi, h, longitudinal=longitudinal, cross_section=section)
+    )
 
 
 def hair_params(params):
@@ -636,8 +638,9 @@ def far_model_function(renderer, *, bessel, aspect=None):
     longitudinal = "exact" if bessel == "exact" else {"mitsuba": "mitsuba", "cycles": "pbrt"}[renderer]
     section = _section(aspect)
     return jax.jit(
-        lambda p, wo, wi: hairjax.bcsdf_far(p, wo, wi, longitudinal=longitudinal, azimuthal="reference",
-                                            cross_section=section)
+        lambda p, wo, wi: hairjax.bcsdf_far(
+            p, wo, wi, longitudinal=longitudinal, azimuthal="reference", cross_section=section
+        )
     )
 
 

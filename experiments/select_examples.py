@@ -26,7 +26,9 @@ TOLERANCE = 1e-2
 # sigma_a ranges per channel (RGB), roughness ranges: blond / dark, smooth / rough.
 SCENES = {
     "blond, smooth": dict(sigma_a=((0.05, 0.1, 0.2), (0.1, 0.2, 0.4)), beta_m=(0.15, 0.3), beta_n=(0.2, 0.4)),
-    "brown, medium": dict(sigma_a=((0.4, 0.7, 1.3), (0.7, 1.1, 2.2)), beta_m=(0.25, 0.4), beta_n=(0.25, 0.45)),
+    "brown, medium": dict(
+        sigma_a=((0.4, 0.7, 1.3), (0.7, 1.1, 2.2)), beta_m=(0.25, 0.4), beta_n=(0.25, 0.45)
+    ),
     "black": dict(sigma_a=((3.0, 5.0, 8.0), (5.0, 8.0, 12.0)), beta_m=(0.2, 0.4), beta_n=(0.2, 0.4)),
     "rough (fur)": dict(beta_m=(0.5, 0.7), beta_n=(0.6, 0.8)),
 }
@@ -52,21 +54,41 @@ def main():
     for field in ("near", "far"):
         for name, ranges in SCENES.items():
             time_pairs = 1 << 16 if field == "near" else 1 << 12
-            sel = hairjax.select_model(TOLERANCE, params=ranges, field=field, samples=4, pairs=192, time_pairs=time_pairs)
+            sel = hairjax.select_model(
+                TOLERANCE, params=ranges, field=field, samples=4, pairs=192, time_pairs=time_pairs
+            )
             held = held_out_error(sel.config, ranges)
-            rows.append((field, name, describe(sel.config), sel.error, held, sel.cost_ns, describe(sel.default),
-                         sel.default_error, sel.default_cost_ns))
-            print(f"{field:4s} {name:14s} -> {describe(sel.config):40s} err {sel.error:.1e} (held-out {held:.1e}) "
-                  f"{sel.cost_ns:8.1f} ns | default err {sel.default_error:.1e} {sel.default_cost_ns:8.1f} ns", flush=True)
+            rows.append(
+                (
+                    field,
+                    name,
+                    describe(sel.config),
+                    sel.error,
+                    held,
+                    sel.cost_ns,
+                    describe(sel.default),
+                    sel.default_error,
+                    sel.default_cost_ns,
+                )
+            )
+            print(
+                f"{field:4s} {name:14s} -> {describe(sel.config):40s} err {sel.error:.1e} (held-out {held:.1e}) "
+                f"{sel.cost_ns:8.1f} ns | default err {sel.default_error:.1e} {sel.default_cost_ns:8.1f} ns",
+                flush=True,
+            )
     seconds = time.perf_counter() - t0
     with open(OUT, "w") as f:
         f.write("<!-- written by experiments/select_examples.py -->\n\n")
         f.write(f"Tolerance {TOLERANCE:g} (relative, floor 1e-3); {seconds:.0f} s.\n\n")
-        f.write("| field | scene | chosen | probe error | held-out error | ns/eval | default | default error | default ns/eval | saving |\n")
+        f.write(
+            "| field | scene | chosen | probe error | held-out error | ns/eval | default | default error | default ns/eval | saving |\n"
+        )
         f.write("|---|---|---|---|---|---|---|---|---|---|\n")
         for field, name, chosen, e, held, cost, dflt, de, dc in rows:
-            f.write(f"| {field} | {name} | {chosen} | {e:.1e} | {held:.1e} | {cost:.1f} | {dflt} | {de:.1e} | {dc:.1f} | "
-                    f"{dc / cost:.2f}x |\n")
+            f.write(
+                f"| {field} | {name} | {chosen} | {e:.1e} | {held:.1e} | {cost:.1f} | {dflt} | {de:.1e} | {dc:.1f} | "
+                f"{dc / cost:.2f}x |\n"
+            )
     print(f"wrote {OUT} ({seconds:.0f} s)")
 
 

@@ -68,24 +68,43 @@ def unit(theta, phi):
 
 def probe_wi(theta_o):
     """K = 12 probe directions for an incident inclination theta_o (radians)."""
-    th = np.array([-theta_o, -theta_o, -theta_o, -theta_o + 0.3, -theta_o - 0.3, 0.0, 0.0, 1.45, -1.45,
-                   math.pi / 2 - 1e-4, -theta_o, 0.7])
+    th = np.array(
+        [
+            -theta_o,
+            -theta_o,
+            -theta_o,
+            -theta_o + 0.3,
+            -theta_o - 0.3,
+            0.0,
+            0.0,
+            1.45,
+            -1.45,
+            math.pi / 2 - 1e-4,
+            -theta_o,
+            0.7,
+        ]
+    )
     ph = np.array([0.0, math.pi, 2.4, 1.0, -1.0, math.pi / 2, -2.8, 0.3, math.pi, 0.0, -0.4, 3.1])
     th = np.clip(th, -math.pi / 2, math.pi / 2)
     return unit(th, ph)
 
 
 def params_of(d, dtype):
-    return hairjax.HairParams(*(jnp.asarray(d[k], dtype) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha")))
+    return hairjax.HairParams(
+        *(jnp.asarray(d[k], dtype) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha"))
+    )
 
 
 def make_eval(kind, kw):
     if kind == "near":
+
         def f(prm, wo, wi, h):
             return hairjax.bcsdf(prm, wo, wi, h, **kw)
     else:
+
         def f(prm, wo, wi, h):
             return hairjax.bcsdf_far(prm, wo, wi, **kw)
+
     return f
 
 
@@ -100,7 +119,10 @@ def score(kind, kw, cells, dtype):
     f = make_eval(kind, kw)
     ref = reference_eval(kind)
     g_cells = len(cells)
-    stack = lambda key: np.stack([np.broadcast_to(np.asarray(c[0][key], float), np.shape(BASE[key])) for c in cells])  # noqa: E731
+
+    def stack(key):
+        return np.stack([np.broadcast_to(np.asarray(c[0][key], float), np.shape(BASE[key])) for c in cells])  # noqa: E731
+
     pd = {k: stack(k) for k in BASE}
     theta_o = np.array([c[1] for c in cells])
     h = np.array([c[2] for c in cells])
@@ -136,17 +158,37 @@ def slices(n):
     logs = lambda a, b: np.geomspace(a, b, n)  # noqa: E731
     out = {}
     th = lin(-math.pi / 2, math.pi / 2)
-    out["A"] = ("theta_o [deg]", np.degrees(th), "h", lin(-1, 1),
-                [(BASE, t, hh) for hh in lin(-1, 1) for t in th])
+    out["A"] = (
+        "theta_o [deg]",
+        np.degrees(th),
+        "h",
+        lin(-1, 1),
+        [(BASE, t, hh) for hh in lin(-1, 1) for t in th],
+    )
     bm, bn = logs(0.01, 1.0), logs(0.01, 1.0)
-    out["B"] = ("beta_m", bm, "beta_n", bn,
-                [(dict(BASE, beta_m=a, beta_n=b), 0.3, 0.3) for b in bn for a in bm])
+    out["B"] = (
+        "beta_m",
+        bm,
+        "beta_n",
+        bn,
+        [(dict(BASE, beta_m=a, beta_n=b), 0.3, 0.3) for b in bn for a in bm],
+    )
     sa = np.concatenate([[0.0], logs(1e-3, 1e3)[: n - 1]])
     et = lin(1.01, 2.5)
-    out["C"] = ("sigma_a (all channels)", sa, "eta", et,
-                [(dict(BASE, sigma_a=(s, s, s), eta=e), 0.3, 0.3) for e in et for s in sa])
-    out["D"] = ("theta_o [deg]", np.degrees(th), "eta", et,
-                [(dict(BASE, eta=e), t, 0.3) for e in et for t in th])
+    out["C"] = (
+        "sigma_a (all channels)",
+        sa,
+        "eta",
+        et,
+        [(dict(BASE, sigma_a=(s, s, s), eta=e), 0.3, 0.3) for e in et for s in sa],
+    )
+    out["D"] = (
+        "theta_o [deg]",
+        np.degrees(th),
+        "eta",
+        et,
+        [(dict(BASE, eta=e), t, 0.3) for e in et for t in th],
+    )
     return out
 
 
@@ -203,26 +245,51 @@ def main():
     os.makedirs(FIG, exist_ok=True)
     sl = slices(n)
     for sname, (xl, xs, yl, ys, _) in sl.items():
-        fig, axes = plt.subplots(len(dtypes), len(methods), figsize=(2.0 * len(methods), 2.2 * len(dtypes) + 0.6),
-                                 squeeze=False, sharex=True, sharey=True)
+        fig, axes = plt.subplots(
+            len(dtypes),
+            len(methods),
+            figsize=(2.0 * len(methods), 2.2 * len(dtypes) + 0.6),
+            squeeze=False,
+            sharex=True,
+            sharey=True,
+        )
         for j, mname in enumerate(methods):
             for i, dt in enumerate(dtypes):
                 bad_v, bad_g, err = results[(sname, mname, dt)]
                 code = np.where(bad_v, 3, np.where(bad_g, 2, np.where(err > TOL, 1, 0)))
                 ax = axes[i, j]
-                ax.pcolormesh(np.arange(len(xs) + 1), np.arange(len(ys) + 1), code, vmin=0, vmax=3,
-                              cmap=matplotlib.colors.ListedColormap(["#e8f5e9", "#ffb74d", "#7b1fa2", "#c62828"]))
+                ax.pcolormesh(
+                    np.arange(len(xs) + 1),
+                    np.arange(len(ys) + 1),
+                    code,
+                    vmin=0,
+                    vmax=3,
+                    cmap=matplotlib.colors.ListedColormap(["#e8f5e9", "#ffb74d", "#7b1fa2", "#c62828"]),
+                )
                 ax.set_title(f"{mname}\n{dt}", fontsize=6)
-                ax.set_xticks([0, len(xs) // 2, len(xs)], [f"{xs[0]:.3g}", f"{xs[len(xs) // 2]:.3g}", f"{xs[-1]:.3g}"], fontsize=5)
-                ax.set_yticks([0, len(ys) // 2, len(ys)], [f"{ys[0]:.3g}", f"{ys[len(ys) // 2]:.3g}", f"{ys[-1]:.3g}"], fontsize=5)
+                ax.set_xticks(
+                    [0, len(xs) // 2, len(xs)],
+                    [f"{xs[0]:.3g}", f"{xs[len(xs) // 2]:.3g}", f"{xs[-1]:.3g}"],
+                    fontsize=5,
+                )
+                ax.set_yticks(
+                    [0, len(ys) // 2, len(ys)],
+                    [f"{ys[0]:.3g}", f"{ys[len(ys) // 2]:.3g}", f"{ys[-1]:.3g}"],
+                    fontsize=5,
+                )
         far_note = " (far field: x = theta_o, rows repeat)" if sname == "A" else ""
-        fig.suptitle(f"slice {sname}: x = {xl}, y = {yl}{far_note}. green ok, orange err > 1e-2, "
-                     "purple non-finite gradient, red non-finite value", fontsize=7)
+        fig.suptitle(
+            f"slice {sname}: x = {xl}, y = {yl}{far_note}. green ok, orange err > 1e-2, "
+            "purple non-finite gradient, red non-finite value",
+            fontsize=7,
+        )
         fig.tight_layout()
         fig.savefig(os.path.join(FIG, f"stability_{sname}.png"), dpi=110)
         plt.close(fig)
-    lines = ["| method | dtype | " + " | ".join(f"slice {s}" for s in sl) + " |",
-             "|---|---|" + "---|" * len(sl)]
+    lines = [
+        "| method | dtype | " + " | ".join(f"slice {s}" for s in sl) + " |",
+        "|---|---|" + "---|" * len(sl),
+    ]
     for mname in methods:
         for dt in dtypes:
             cells = []

@@ -26,8 +26,18 @@ def bravais():
     theta = np.radians(np.linspace(0, 89, 400))
     fig, ax = plt.subplots(figsize=(6, 4))
     for eta, style in ((1.33, ":"), (1.55, "-"), (2.0, "--")):
-        ax.plot(np.degrees(theta), hairjax.bravais_index(theta, eta), "C0" + style, label=f"eta' (Bravais), eta={eta}")
-        ax.plot(np.degrees(theta), hairjax.anti_bravais_index(theta, eta), "C3" + style, label=f"eta'' (anti-Bravais), eta={eta}")
+        ax.plot(
+            np.degrees(theta),
+            hairjax.bravais_index(theta, eta),
+            "C0" + style,
+            label=f"eta' (Bravais), eta={eta}",
+        )
+        ax.plot(
+            np.degrees(theta),
+            hairjax.anti_bravais_index(theta, eta),
+            "C3" + style,
+            label=f"eta'' (anti-Bravais), eta={eta}",
+        )
     ax.set_ylim(0, 6)
     ax.set_xlabel("inclination theta to the normal plane [deg]")
     ax.set_ylabel("projected index")
@@ -54,12 +64,16 @@ def error_2d_3d():
         wrong = ((eta2 * cos_gi - cos_gt) / (eta2 * cos_gi + cos_gt)) ** 2
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     err = np.maximum(np.abs(np.asarray(r_s) - ref_s), np.abs(np.asarray(r_p) - ref_p))
-    im = axes[0].imshow(np.log10(err + 1e-18), extent=[-1, 1, -89.9, 89.9], aspect="auto", origin="lower", cmap="viridis")
+    im = axes[0].imshow(
+        np.log10(err + 1e-18), extent=[-1, 1, -89.9, 89.9], aspect="auto", origin="lower", cmap="viridis"
+    )
     fig.colorbar(im, ax=axes[0], label="log10 max(|r_s - R_s^3D|, |r_p - R_p^3D|)")
     axes[0].set_title(f"projected Fresnel vs 3D (max {err.max():.1e})")
     axes[0].set_xlabel("h")
     axes[0].set_ylabel("theta [deg]")
-    im = axes[1].imshow(np.abs(wrong - ref_p), extent=[-1, 1, -89.9, 89.9], aspect="auto", origin="lower", cmap="magma")
+    im = axes[1].imshow(
+        np.abs(wrong - ref_p), extent=[-1, 1, -89.9, 89.9], aspect="auto", origin="lower", cmap="magma"
+    )
     fig.colorbar(im, ax=axes[1], label="|r_p(eta'' in Snell) - R_p^3D|")
     axes[1].set_title(f"eta'' used in Snell's law (max {np.nanmax(np.abs(wrong - ref_p)):.2f})")
     axes[1].set_xlabel("h")

@@ -57,7 +57,9 @@ def _sum_to(x, shape):
     return jnp.sum(x, axis=axes, keepdims=True) if axes else x
 
 
-def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, g, *, p_max: int, residual: bool):
+def value_and_param_vjp(
+    params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, g, *, p_max: int, residual: bool
+):
     """S (..., C) and d/dparams sum(g S) as a :class:`HairParams`, for unvalidated angles.
 
     Inputs as the near-field kernel of :func:`hairjax.bcsdf` takes them (sines and cosines of
@@ -118,12 +120,16 @@ def value_and_param_vjp(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, 
     for c in range(channels):
         sigma_c, g_c = sigma_a[..., c], g[..., c]
         pf = absorb(geo, sigma_c)
-        parts = [attenuation_partials(p, pf) for p in range(p_max)] + ([residual_partials(p_max, pf)] if residual else [])
+        parts = [attenuation_partials(p, pf) for p in range(p_max)] + (
+            [residual_partials(p_max, pf)] if residual else []
+        )
         values.append(sum(w_p * a.value for w_p, a in zip(w, parts)))
         g_w = [acc + g_c * a.value for acc, a in zip(g_w, parts)]
         g_f = g_f + g_c * sum(w_p * a.d_f for w_p, a in zip(w, parts))
         g_one_minus_f = g_one_minus_f + g_c * sum(w_p * a.d_one_minus_f for w_p, a in zip(w, parts))
-        ds_x = pf.t * sum(w_p * (a.d_one_minus_t - a.d_t) for w_p, a in zip(w, parts))  # dT/dx = -T, d(1-T)/dx = T
+        ds_x = pf.t * sum(
+            w_p * (a.d_one_minus_t - a.d_t) for w_p, a in zip(w, parts)
+        )  # dT/dx = -T, d(1-T)/dx = T
         g_length = g_length + g_c * sigma_c * ds_x
         c_sigma.append(g_c * geo.length * ds_x)
     value = jnp.stack(values, -1)

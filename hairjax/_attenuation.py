@@ -93,7 +93,12 @@ def residual_from_factors(p_max: int, pf: PathFactors):
     in [0, 1]. Written so, it has no 0/0 where F -> 1 and T -> 1 (grazing, sigma_a = 0):
     there q is taken as 1, its limit along sigma_a = 0.
     """
-    return pf.one_minus_f * pf.f ** (p_max - 1) * pf.t**p_max * escape_fraction(pf.f, pf.one_minus_f, pf.one_minus_t)
+    return (
+        pf.one_minus_f
+        * pf.f ** (p_max - 1)
+        * pf.t**p_max
+        * escape_fraction(pf.f, pf.one_minus_f, pf.one_minus_t)
+    )
 
 
 def escape_fraction(f, one_minus_f, one_minus_t):
@@ -129,7 +134,9 @@ def attenuation_partials(p: int, pf: PathFactors) -> FactorPartials:
         return FactorPartials(value, jnp.ones_like(value), zero, zero, zero)
     f, g, t = pf.f, pf.one_minus_f, pf.t
     d_f = (p - 1) * jnp.square(g) * f ** (p - 2) * t**p if p >= 2 else zero
-    return FactorPartials(value, d_f, 2.0 * g * f ** (p - 1) * t**p, p * jnp.square(g) * f ** (p - 1) * t ** (p - 1), zero)
+    return FactorPartials(
+        value, d_f, 2.0 * g * f ** (p - 1) * t**p, p * jnp.square(g) * f ** (p - 1) * t ** (p - 1), zero
+    )
 
 
 def residual_partials(p_max: int, pf: PathFactors) -> FactorPartials:
@@ -150,7 +157,13 @@ def residual_partials(p_max: int, pf: PathFactors) -> FactorPartials:
     if p_max >= 2:
         d_f = d_f + (p_max - 1) * g * f ** (p_max - 2) * t**p_max * q
     # d/dG (G q) = q + G (1 - q) / D = q (2 - q) where D > 0 (G / D = q), and 1 where D = 0.
-    return FactorPartials(value, d_f, base * q * (2.0 - q), p_max * g * f ** (p_max - 1) * t ** (p_max - 1) * q, -g * f * base * q * inv_d)
+    return FactorPartials(
+        value,
+        d_f,
+        base * q * (2.0 - q),
+        p_max * g * f ** (p_max - 1) * t ** (p_max - 1) * q,
+        -g * f * base * q * inv_d,
+    )
 
 
 def attenuation_kernel(p: int, h, sin_theta, cos_theta, eta, sigma_a):
@@ -221,8 +234,9 @@ def _traced(p_max, h, theta, eta, sigma_a, cross_section, phi):
     section = validated(cross_section)
     h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
     sigma_a, phi = check_sigma_a(sigma_a), check_finite(phi, "phi")
-    shape = jnp.broadcast_shapes(h.shape, theta.shape, eta.shape, phi.shape, jnp.shape(section.a),
-                                 jnp.shape(section.b))
+    shape = jnp.broadcast_shapes(
+        h.shape, theta.shape, eta.shape, phi.shape, jnp.shape(section.a), jnp.shape(section.b)
+    )
     phi = jnp.broadcast_to(phi, shape)
     cos_theta = jnp.cos(theta)
 
@@ -233,8 +247,16 @@ def _traced(p_max, h, theta, eta, sigma_a, cross_section, phi):
     return over_orientations(section, jnp.cos(phi), jnp.sin(phi), evaluate)
 
 
-def attenuation(p: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels, *, cross_section=Circle(),
-                phi: Angle = 0.0) -> PerChannel:
+def attenuation(
+    p: int,
+    h: Offset,
+    theta: Angle,
+    eta: Scalar,
+    sigma_a: Channels,
+    *,
+    cross_section=Circle(),
+    phi: Angle = 0.0,
+) -> PerChannel:
     """Attenuation A_p of path p at offset h (docs/theory.md §4; docs/cross_sections.md §3).
 
     Args:
@@ -261,8 +283,16 @@ def attenuation(p: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels,
     return lobes[p]
 
 
-def attenuation_residual(p_max: int, h: Offset, theta: Angle, eta: Scalar, sigma_a: Channels, *,
-                         cross_section=Circle(), phi: Angle = 0.0) -> PerChannel:
+def attenuation_residual(
+    p_max: int,
+    h: Offset,
+    theta: Angle,
+    eta: Scalar,
+    sigma_a: Channels,
+    *,
+    cross_section=Circle(),
+    phi: Angle = 0.0,
+) -> PerChannel:
     """The sum of A_p over all p >= p_max; arguments as :func:`attenuation`.
 
     p_max is a Python int >= 1. On the circle it is the geometric series in F T in closed form;
@@ -276,8 +306,9 @@ def attenuation_residual(p_max: int, h: Offset, theta: Angle, eta: Scalar, sigma
     return _traced(p_max, h, theta, eta, sigma_a, cross_section, phi)[1]
 
 
-def exit_azimuth(p: int, h: Offset, theta: Angle, eta: Scalar, *, cross_section=Circle(),
-                 phi: Angle = 0.0) -> PerSample:
+def exit_azimuth(
+    p: int, h: Offset, theta: Angle, eta: Scalar, *, cross_section=Circle(), phi: Angle = 0.0
+) -> PerSample:
     """Exit azimuth Phi(p, h), radians, not wrapped (docs/theory.md §5).
 
     The azimuth of the exit direction minus that of the incident direction ``wo`` (both
@@ -291,7 +322,9 @@ def exit_azimuth(p: int, h: Offset, theta: Angle, eta: Scalar, *, cross_section=
         h, theta, eta = check_h(h), check_theta(theta), check_eta(eta)
         return exit_azimuth_kernel(p, h, jnp.sin(theta), jnp.cos(theta), eta)
     if cross_section.random_orientation:
-        raise ValueError("exit_azimuth needs a fixed rotation: cross_section.rotation is None (random orientation)")
+        raise ValueError(
+            "exit_azimuth needs a fixed rotation: cross_section.rotation is None (random orientation)"
+        )
     section = validated(cross_section)
     h, theta, eta, phi = check_h(h), check_theta(theta), check_eta(eta), check_finite(phi, "phi")
     w = local_direction(jnp.cos(phi), jnp.sin(phi), section.rotation)

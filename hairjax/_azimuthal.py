@@ -156,7 +156,9 @@ def incidence_rotation(azimuth: Azimuth, sin_gamma_i, cos_gamma_i, *, materializ
     if not materialize:
         return Azimuth(re, im)
     shape = jnp.broadcast_shapes(jnp.shape(re), jnp.shape(im))
-    z = jax.lax.optimization_barrier(jnp.stack([jnp.broadcast_to(re, shape), jnp.broadcast_to(im, shape)], -1))
+    z = jax.lax.optimization_barrier(
+        jnp.stack([jnp.broadcast_to(re, shape), jnp.broadcast_to(im, shape)], -1)
+    )
     return Azimuth(z[..., 0], z[..., 1])
 
 
@@ -196,8 +198,19 @@ def detector_around_exit(phi, phi_p, s, kind: str = "logistic"):
     return detector_density(wrap_angle(phi - phi_p), s, kind)
 
 
-def near_field_terms(eta, beta_n, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector: str,
-                     materialize_rotation=True, weights=None):
+def near_field_terms(
+    eta,
+    beta_n,
+    sin_theta_o,
+    cos_theta_o,
+    azimuth,
+    h,
+    *,
+    p_max,
+    detector: str,
+    materialize_rotation=True,
+    weights=None,
+):
     """[N_p(phi; h) for p < p_max], per sample (no channel axis); [weights[p] N_p] if
     ``weights`` is given (the near field's M_p, formed as in :func:`detector`).
 

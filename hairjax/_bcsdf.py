@@ -55,7 +55,9 @@ def check_model_options(p_max, longitudinal, detector):
     choice_option("detector", detector, DETECTORS)
 
 
-def attenuated_azimuthal_terms(eta, sigma_a, beta_n, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector):
+def attenuated_azimuthal_terms(
+    eta, sigma_a, beta_n, sin_theta_o, cos_theta_o, azimuth, h, *, p_max, detector
+):
     """[A_p N_p for p < p_max] + [A_residual / (2 pi)], each (..., C), in the near field at offsets h."""
     pf = path_factors(h, sin_theta_o, cos_theta_o, eta, sigma_a, channel_axis=True)
     n = near_field_terms(eta, beta_n, sin_theta_o, cos_theta_o, azimuth, h, p_max=p_max, detector=detector)
@@ -100,10 +102,12 @@ CLOSED_MODEL = ("exact", "logistic")  # (longitudinal, detector) the closed-form
 
 def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual):
     """The near-field kernel on angles (unvalidated): plain JAX, every autodiff mode."""
-    m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
-                           longitudinal=longitudinal)
-    w = near_field_terms(params.eta, params.beta_n, sin_o, cos_o, phi, h, p_max=p_max, detector=detector,
-                         weights=m[:p_max])
+    m = longitudinal_terms(
+        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
+    )
+    w = near_field_terms(
+        params.eta, params.beta_n, sin_o, cos_o, phi, h, p_max=p_max, detector=detector, weights=m[:p_max]
+    )
     pf = absorb(path_geometry(h, sin_o, cos_o, params.eta), params.sigma_a, channel_axis=True)
     terms = [attenuation_from_factors(p, pf) for p in range(p_max)] + [residual_from_factors(p_max, pf)]
     return lobe_sum(w + [m[p_max] * (1.0 / (2.0 * PI))], terms, residual)
@@ -123,18 +127,22 @@ def over_section(section, params, wo, arrays, evaluate):
     return over_orientations(section, cos_phi_o, sin_phi_o, evaluate)
 
 
-def _near_field_traced(params, wo, sin_o, cos_o, sin_i, cos_i, phi, h, section, p_max, longitudinal, detector,
-                       residual):
+def _near_field_traced(
+    params, wo, sin_o, cos_o, sin_i, cos_i, phi, h, section, p_max, longitudinal, detector, residual
+):
     """The near field of a traced (elliptical) section: the lobes of :func:`_near_field`, with
     A_p and the exit directions from the exact 2D trace (docs/cross_sections.md §3)."""
-    m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
-                           longitudinal=longitudinal)
+    m = longitudinal_terms(
+        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
+    )
     s = azimuthal_scale(params.beta_n)
 
     def evaluate(w, e):
         paths = ellipse_paths(p_max, h, w, e.a, e.b, cos_o, params.eta)
-        weights = [detector_density(exit_offset(phi, x.y, x.z), s, detector, weight=m_p)
-                   for x, m_p in zip(paths.exit, m)]
+        weights = [
+            detector_density(exit_offset(phi, x.y, x.z), s, detector, weight=m_p)
+            for x, m_p in zip(paths.exit, m)
+        ]
         lobes, res = traced_attenuations(paths, params.sigma_a, channel_axis=True)
         return lobe_sum(weights + [m[p_max] * (1.0 / (2.0 * PI))], lobes + [res], residual)
 
@@ -150,7 +158,9 @@ def _near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residu
 def _near_field_closed_fwd(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
     # symbolic_zeros: every differentiable argument arrives as CustomVJPPrimal(value, perturbed).
     values = jax.tree.map(lambda x: x.value, (params, sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal)
-    geometry_perturbed = any(x.perturbed for x in jax.tree.leaves((sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal))
+    geometry_perturbed = any(
+        x.perturbed for x in jax.tree.leaves((sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal)
+    )
     out = _near_field(*values, p_max, *CLOSED_MODEL, residual)
     # Whether the angles need cotangents, as a static shape (residuals must be arrays).
     return out, (values, jnp.zeros((int(geometry_perturbed),)))
@@ -227,17 +237,41 @@ def bcsdf(
     if traced:
         if gradient == "closed":
             raise ValueError("gradient='closed' is written for the circular section; use gradient='autodiff'")
-        value = _near_field_traced(params, jnp.asarray(wo), sin_o, cos_o, sin_i, cos_i, phi, h, cross_section, p_max,
-                                   longitudinal, detector, residual)
+        value = _near_field_traced(
+            params,
+            jnp.asarray(wo),
+            sin_o,
+            cos_o,
+            sin_i,
+            cos_i,
+            phi,
+            h,
+            cross_section,
+            p_max,
+            longitudinal,
+            detector,
+            residual,
+        )
         return checked(value, rules + section_rules(cross_section))
     if gradient == "closed":
         _check_closed(longitudinal, detector)
         return checked(_near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual), rules)
-    return checked(_near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual), rules)
+    return checked(
+        _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual),
+        rules,
+    )
 
 
-def bcsdf_value_and_grad(params: HairParams, wo: Direction, wi: Direction, h: Offset, cotangent=None, *,
-                         p_max: int = 3, residual: bool = True) -> tuple[BCSDFValue, HairParams]:
+def bcsdf_value_and_grad(
+    params: HairParams,
+    wo: Direction,
+    wi: Direction,
+    h: Offset,
+    cotangent=None,
+    *,
+    p_max: int = 3,
+    residual: bool = True,
+) -> tuple[BCSDFValue, HairParams]:
     """S = :func:`bcsdf` and the gradient of sum(cotangent * S) w.r.t. ``params``, in one pass.
 
     The adjoint step of a renderer or fit that knows the cotangent of the BCSDF values
@@ -254,13 +288,22 @@ def bcsdf_value_and_grad(params: HairParams, wo: Direction, wi: Direction, h: Of
     check_model_options(p_max, *CLOSED_MODEL)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
     h = jnp.asarray(h)
-    cotangent = jnp.ones((), jnp.result_type(sin_o, params.eta)) if cotangent is None else jnp.asarray(cotangent)
-    shape = jnp.broadcast_shapes(jnp.shape(sin_o), jnp.shape(h), jnp.shape(params.eta)) + jnp.shape(params.sigma_a)[-1:]
+    cotangent = (
+        jnp.ones((), jnp.result_type(sin_o, params.eta)) if cotangent is None else jnp.asarray(cotangent)
+    )
+    shape = (
+        jnp.broadcast_shapes(jnp.shape(sin_o), jnp.shape(h), jnp.shape(params.eta))
+        + jnp.shape(params.sigma_a)[-1:]
+    )
     try:
         jnp.broadcast_shapes(jnp.shape(cotangent), shape)
     except ValueError:
-        raise ValueError(f"cotangent of shape {jnp.shape(cotangent)} does not broadcast against the values' shape {shape}") from None
-    value, grad = value_and_param_vjp(params, sin_o, cos_o, sin_i, cos_i, phi, h, cotangent, p_max=p_max, residual=residual)
+        raise ValueError(
+            f"cotangent of shape {jnp.shape(cotangent)} does not broadcast against the values' shape {shape}"
+        ) from None
+    value, grad = value_and_param_vjp(
+        params, sin_o, cos_o, sin_i, cos_i, phi, h, cotangent, p_max=p_max, residual=residual
+    )
     return checked(value, rules), grad
 
 
@@ -277,7 +320,9 @@ def far_azimuthal_terms(eta, sigma_a, beta_n, sin_o, cos_o, phi, *, p_max, detec
     ``phi``: an :class:`hairjax._azimuthal.Azimuth` or the angle phi_i - phi_o.
     """
     paths = circle_paths(eta, sigma_a, sin_o, cos_o, p_max=p_max, order=order, panels=panels)
-    terms = convolve(paths, jnp.asarray(as_azimuth(phi).angle)[..., None], azimuthal_scale(beta_n), detector=detector)
+    terms = convolve(
+        paths, jnp.asarray(as_azimuth(phi).angle)[..., None], azimuthal_scale(beta_n), detector=detector
+    )
     return [t[..., 0, :] for t in terms]
 
 
@@ -317,17 +362,21 @@ def bcsdf_far(
     int_option("order", order, 1)
     traced = not isinstance(check_cross_section(cross_section), Circle)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi)
-    m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
-                           longitudinal=longitudinal)
+    m = longitudinal_terms(
+        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
+    )
     if traced and azimuthal in ("quadrature", "reference"):
         order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
         s = azimuthal_scale(params.beta_n)
         phi_angle = jnp.asarray(phi.angle)[..., None]
 
         def evaluate(w, e):
-            paths = traced_paths(params.eta, params.sigma_a, cos_o, w, e.a, e.b, p_max=p_max, order=order,
-                                 panels=panels)
-            return lobe_sum(m, [t[..., 0, :] for t in convolve(paths, phi_angle, s, detector=detector)], residual)
+            paths = traced_paths(
+                params.eta, params.sigma_a, cos_o, w, e.a, e.b, p_max=p_max, order=order, panels=panels
+            )
+            return lobe_sum(
+                m, [t[..., 0, :] for t in convolve(paths, phi_angle, s, detector=detector)], residual
+            )
 
         value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
@@ -341,19 +390,49 @@ def bcsdf_far(
         def evaluate(w, e):
             del w  # the root sum is the circle's; only eta* depends on the orientation
             c, s2 = jnp.cos(e.rotation), jnp.sin(e.rotation)
-            u, v = cos_h * c + sin_h * s2, sin_h * c - cos_h * s2  # the half-angle direction in the ellipse's axes
+            u, v = (
+                cos_h * c + sin_h * s2,
+                sin_h * c - cos_h * s2,
+            )  # the half-angle direction in the ellipse's axes
             eta_trt = eccentric_index(params.eta, e.a / e.b, u * u - v * v)
-            an = far_roots(params.eta, params.sigma_a, sin_o, cos_o, phi.angle, p_max=p_max, cubic=cubic, order=order,
-                           eta_trt=eta_trt)
+            an = far_roots(
+                params.eta,
+                params.sigma_a,
+                sin_o,
+                cos_o,
+                phi.angle,
+                p_max=p_max,
+                cubic=cubic,
+                order=order,
+                eta_trt=eta_trt,
+            )
             return lobe_sum(m, an, residual)
 
         value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
     if azimuthal in ("quadrature", "reference"):
         order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
-        an = far_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, p_max=p_max,
-                                 detector=detector, order=order, panels=panels)
+        an = far_azimuthal_terms(
+            params.eta,
+            params.sigma_a,
+            params.beta_n,
+            sin_o,
+            cos_o,
+            phi,
+            p_max=p_max,
+            detector=detector,
+            order=order,
+            panels=panels,
+        )
     else:
-        an = far_roots(params.eta, params.sigma_a, sin_o, cos_o, phi.angle, p_max=p_max,
-                       cubic=(azimuthal == "marschner_cubic"), order=order)
+        an = far_roots(
+            params.eta,
+            params.sigma_a,
+            sin_o,
+            cos_o,
+            phi.angle,
+            p_max=p_max,
+            cubic=(azimuthal == "marschner_cubic"),
+            order=order,
+        )
     return checked(lobe_sum(m, an, residual), rules)

@@ -33,9 +33,12 @@ GRADIENT_BLOCK, GRADIENT_BLOCKS = _tuning.GRADIENT_BLOCK, _tuning.GRADIENT_BLOCK
 
 def _default_chunk(float32_chunk, arrays):
     """``float32_chunk`` scaled down by the widest floating dtype among ``arrays`` (as jit will see them)."""
-    dtypes = [jax.dtypes.canonicalize_dtype(a.dtype if hasattr(a, "dtype") else np.asarray(a).dtype) for a in arrays]
+    dtypes = [
+        jax.dtypes.canonicalize_dtype(a.dtype if hasattr(a, "dtype") else np.asarray(a).dtype) for a in arrays
+    ]
     itemsize = max((d.itemsize for d in dtypes if jnp.issubdtype(d, jnp.floating)), default=4)
     return max(1, float32_chunk * 4 // itemsize)
+
 
 _jitted = weakref.WeakKeyDictionary()  # deferred checks (module doc)
 _value_and_grad = weakref.WeakKeyDictionary()
@@ -100,13 +103,17 @@ def _split(arrays, chunk):
     n = a0.shape[0]
     for k, a in sized[1:]:
         if a.shape[0] != n:
-            raise ValueError(f"per-sample argument {k} has {a.shape[0]} samples along axis 0, argument {k0} has {n}")
+            raise ValueError(
+                f"per-sample argument {k} has {a.shape[0]} samples along axis 0, argument {k0} has {n}"
+            )
     # Scalars (e.g. one h for all pairs) go to every chunk unchanged.
-    return n, [tuple(a[i:i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
+    return n, [tuple(a[i : i + chunk] if a.ndim > 0 else a for a in arrays) for i in range(0, n, int(chunk))]
 
 
 def _check_blocks(blocks):
-    if blocks is not None and (not isinstance(blocks, (int, np.integer)) or isinstance(blocks, bool) or blocks < 1):
+    if blocks is not None and (
+        not isinstance(blocks, (int, np.integer)) or isinstance(blocks, bool) or blocks < 1
+    ):
         raise ValueError(f"blocks must be None or an int >= 1, got {blocks!r}")
 
 
@@ -188,10 +195,15 @@ def chunked(fn, *, chunk=None, blocks=None, compiler_options=None):
 
     def run(params, *arrays):
         _, parts = _split(arrays, _default_chunk(FORWARD_CHUNK, arrays) if chunk is None else chunk)
-        f = _cached(_jitted, fn, lambda g: _validate.deferred(_in_blocks(g, blocks)), compiler_options, variant=blocks)
+        f = _cached(
+            _jitted, fn, lambda g: _validate.deferred(_in_blocks(g, blocks)), compiler_options, variant=blocks
+        )
         results = [f(params, *part) for part in parts]
         out = jnp.concatenate([o for r, _ in results for o in r], axis=0)
-        _validate.raise_failed([failed for _, failed in results], _rerun_checked(_jitted_checked, fn, lambda g: g, compiler_options, params, parts))
+        _validate.raise_failed(
+            [failed for _, failed in results],
+            _rerun_checked(_jitted_checked, fn, lambda g: g, compiler_options, params, parts),
+        )
         return out
 
     return run
@@ -211,9 +223,17 @@ def chunked_value_and_grad(loss, params, *arrays, chunk=None, blocks=None, compi
     """
     _check_blocks(blocks)
     _, parts = _split(arrays, _default_chunk(GRADIENT_CHUNK, arrays) if chunk is None else chunk)
-    vg = _cached(_value_and_grad, loss, lambda g: _value_and_grad_in_blocks(g, blocks), compiler_options, variant=blocks)
+    vg = _cached(
+        _value_and_grad,
+        loss,
+        lambda g: _value_and_grad_in_blocks(g, blocks),
+        compiler_options,
+        variant=blocks,
+    )
     outs = [vg(params, *part) for part in parts]
     value, grad = _summed(outs)
-    _validate.raise_failed([f for (_, f), _ in outs], _rerun_checked(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options, params, parts))
+    _validate.raise_failed(
+        [f for (_, f), _ in outs],
+        _rerun_checked(_value_and_grad_checked, loss, jax.value_and_grad, compiler_options, params, parts),
+    )
     return value, grad
-

@@ -88,8 +88,10 @@ CHIANG_COLOR_POLYNOMIAL = (5.969, -0.215, 2.532, -10.73, 5.574, 0.245)
 
 # --- Validation helpers --------------------------------------------------------------------
 
-WAVELENGTH = Range(lambda x: (x >= VISIBLE_RANGE_NM[0]) & (x <= VISIBLE_RANGE_NM[1]),
-                   f"in [{VISIBLE_RANGE_NM[0]:g}, {VISIBLE_RANGE_NM[1]:g}] nm")
+WAVELENGTH = Range(
+    lambda x: (x >= VISIBLE_RANGE_NM[0]) & (x <= VISIBLE_RANGE_NM[1]),
+    f"in [{VISIBLE_RANGE_NM[0]:g}, {VISIBLE_RANGE_NM[1]:g}] nm",
+)
 
 
 def _checked(x, rng: Range, name):
@@ -98,7 +100,9 @@ def _checked(x, rng: Range, name):
 
 def _weak(x):
     """Sequences of Python numbers count as weakly typed, like Python scalars."""
-    if isinstance(x, (list, tuple)) and all(isinstance(v, (int, float)) for v in np.ravel(np.asarray(x, dtype=object))):
+    if isinstance(x, (list, tuple)) and all(
+        isinstance(v, (int, float)) for v in np.ravel(np.asarray(x, dtype=object))
+    ):
         return 1.0
     return x
 
@@ -281,7 +285,9 @@ def _absorbed_kernel(eta, sigma_a, theta, *, order: int, theta_order: int, opaqu
     limit as sigma_a -> infinity, 1 - F.
     """
     dtype = jnp.result_type(eta, sigma_a)
-    batch = jnp.broadcast_shapes(jnp.shape(eta), sigma_a.shape[:-1], () if theta is None else jnp.shape(theta))
+    batch = jnp.broadcast_shapes(
+        jnp.shape(eta), sigma_a.shape[:-1], () if theta is None else jnp.shape(theta)
+    )
     ones = (1,) * len(batch)
     h_np, wh_np = half_offset_rule(order)
     h = jnp.asarray(h_np, dtype).reshape((-1, 1) + ones)
@@ -312,8 +318,9 @@ def _check_rule_orders(order, theta_order):
     int_option("theta_order", theta_order, 1)
 
 
-def fiber_albedo(params: HairParams, *, theta: Angle | None = None, order: int = 64,
-                 theta_order: int = 16) -> PerChannel:
+def fiber_albedo(
+    params: HairParams, *, theta: Angle | None = None, order: int = 64, theta_order: int = 16
+) -> PerChannel:
     """Fraction of the incident light a fiber scatters, per channel: shape (..., C).
 
     The far-field BCSDF integrated over the sphere of scattered directions,
@@ -337,8 +344,14 @@ def fiber_albedo(params: HairParams, *, theta: Angle | None = None, order: int =
     return 1.0 - _absorbed(params.eta, params.sigma_a, theta, order=order, theta_order=theta_order)
 
 
-def fiber_color(params: HairParams, *, wavelengths=None, theta: Angle | None = None, order: int = 64,
-                theta_order: int = 16) -> RGB:
+def fiber_color(
+    params: HairParams,
+    *,
+    wavelengths=None,
+    theta: Angle | None = None,
+    order: int = 64,
+    theta_order: int = 16,
+) -> RGB:
     """A fiber's colour under CIE D65: linear sRGB (..., 3) of :func:`fiber_albedo`.
 
     With ``wavelengths`` (nm) params.sigma_a is spectral, one channel per wavelength, and the
@@ -381,12 +394,19 @@ def _solve_one_albedo(target, eta, theta, *, order, theta_order, tol, max_steps)
 @functools.partial(jax.jit, static_argnames=("order", "theta_order", "tol", "max_steps"))
 def _solve_albedo_batch(target, eta, theta, *, order, theta_order, tol, max_steps):
     """Independent scalar solves over flat arrays of targets, eta (and theta, or None)."""
-    solve = functools.partial(_solve_one_albedo, order=order, theta_order=theta_order, tol=tol, max_steps=max_steps)
+    solve = functools.partial(
+        _solve_one_albedo, order=order, theta_order=theta_order, tol=tol, max_steps=max_steps
+    )
     return jax.vmap(solve, in_axes=(0, 0, None if theta is None else 0))(target, eta, theta)
 
 
 def sigma_a_from_fiber_color(
-    color: Channels, eta: Scalar = 1.55, *, theta: Angle | None = None, order: int = 64, theta_order: int = 16,
+    color: Channels,
+    eta: Scalar = 1.55,
+    *,
+    theta: Angle | None = None,
+    order: int = 64,
+    theta_order: int = 16,
     max_steps: int = 256,
 ) -> PerChannel:
     """The absorption whose single-fiber colour (:func:`fiber_albedo`) is ``color``.
@@ -418,9 +438,14 @@ def sigma_a_from_fiber_color(
     if theta is not None:
         theta = jnp.abs(check_theta(jnp.asarray(theta, dtype)))
     # Targets must lie above the floor, the albedo as sigma_a -> infinity (Fresnel alone).
-    floor = 1.0 - _absorbed(eta, jnp.ones((1,), dtype), theta, order=order, theta_order=theta_order, opaque=True)
-    above_floor = Range(lambda x: x > floor, "above the albedo of a fully absorbing fiber (its Fresnel reflection "
-                        "alone, about 0.1 at eta = 1.55 under uniform light): no sigma_a makes a single fiber darker")
+    floor = 1.0 - _absorbed(
+        eta, jnp.ones((1,), dtype), theta, order=order, theta_order=theta_order, opaque=True
+    )
+    above_floor = Range(
+        lambda x: x > floor,
+        "above the albedo of a fully absorbing fiber (its Fresnel reflection "
+        "alone, about 0.1 at eta = 1.55 under uniform light): no sigma_a makes a single fiber darker",
+    )
     c = _checked(c, above_floor, "color")
     tol = max(1e3 * float(jnp.finfo(dtype).eps), 1e-12)
     shape = c.shape
@@ -437,5 +462,3 @@ def blender_melanin_quantity(melanin):
     """Blender's remap of the Melanin slider to a concentration: -ln(max(1 - m, 1e-4))."""
     m = _checked(jnp.asarray(melanin, _inexact_dtype(melanin)), UNIT_INTERVAL, "melanin")
     return -jnp.log(jnp.maximum(1.0 - m, BLENDER_MELANIN_FLOOR))
-
-

@@ -61,5 +61,7 @@ def jit(fn, options=None, **kwargs):
     if options is None:
         options = compiler_options()
     elif not isinstance(options, dict):
-        raise TypeError(f"compiler_options must be a dict of XLA options or None, got {type(options).__name__}")
+        raise TypeError(
+            f"compiler_options must be a dict of XLA options or None, got {type(options).__name__}"
+        )
     return jax.jit(fn, compiler_options=dict(options), **kwargs) if options else jax.jit(fn, **kwargs)

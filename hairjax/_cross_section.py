@@ -168,7 +168,10 @@ def orientations(e: Ellipse, cos_phi, sin_phi):
     dtype = jnp.result_type(cos_phi, e.a, e.b)
     shape = jnp.broadcast_shapes(cos_phi.shape, jnp.shape(e.a), jnp.shape(e.b))
     psi = orientation_nodes(e, dtype).reshape((-1,) + (1,) * len(shape))
-    w = Vec(jnp.broadcast_to(jnp.cos(psi), psi.shape[:1] + shape), jnp.broadcast_to(jnp.sin(psi), psi.shape[:1] + shape))
+    w = Vec(
+        jnp.broadcast_to(jnp.cos(psi), psi.shape[:1] + shape),
+        jnp.broadcast_to(jnp.sin(psi), psi.shape[:1] + shape),
+    )
     inner = _rebuild(e, a=e.a[None], b=e.b[None], rotation=safe_atan2(sin_phi, cos_phi) - psi)
     weight = half_width(inner.a, inner.b, w)
     return w, inner, weight / jnp.sum(weight, axis=0, keepdims=True)

@@ -252,8 +252,16 @@ def paths(p_max: int, h, w: Vec, a, b, cos_theta, eta) -> Paths:
         exits.append(relative_to(hit.exit_direction(), w))
         inside = inside * hit.f
     next_length, last = hits[-1]
-    return Paths(tuple(weights), tuple(lengths), tuple(exits), inside, travelled + jnp.zeros_like(inside),
-                 last.f, last.one_minus_f, next_length)
+    return Paths(
+        tuple(weights),
+        tuple(lengths),
+        tuple(exits),
+        inside,
+        travelled + jnp.zeros_like(inside),
+        last.f,
+        last.one_minus_f,
+        next_length,
+    )
 
 
 def exit_azimuth(p: int, h, w: Vec, a, b, cos_theta, eta):

@@ -72,7 +72,9 @@ def residual_term(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: 
     return _residual_integral(pf, weight, p_max)
 
 
-def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int, panels: int = 1) -> NodePaths:
+def circle_paths(
+    eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int, panels: int = 1
+) -> NodePaths:
     """:class:`NodePaths` of the circular section, incident inclination theta_o (rows (...,)).
 
     A_p from the path factors of :mod:`hairjax._attenuation` and Phi(p, h) = 2 p gamma_t -
@@ -98,7 +100,9 @@ def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, order: int, 
     lobes, residual = traced_attenuations(paths, sigma_a, channel_axis=True)
     attenuation = [a_p * weight[:, None] for a_p in lobes]
     exit_azimuth = [safe_atan2(e.z, e.y) for e in paths.exit]
-    return NodePaths(attenuation, exit_azimuth, jnp.einsum("...kc,k->...c", residual, weight) * (1.0 / (2.0 * PI)))
+    return NodePaths(
+        attenuation, exit_azimuth, jnp.einsum("...kc,k->...c", residual, weight) * (1.0 / (2.0 * PI))
+    )
 
 
 def detector_matrix(phi, exit_azimuth_p, s, detector: str):
@@ -117,5 +121,8 @@ def convolve(paths: NodePaths, phi, s, *, detector: str):
     ``phi``: (..., M) azimuths phi_i - phi_o of the M samples of each row (radians);
     ``s``: the detector's logistic scale.
     """
-    terms = [contract(detector_matrix(phi, q, s, detector), a) for a, q in zip(paths.attenuation, paths.exit_azimuth)]
+    terms = [
+        contract(detector_matrix(phi, q, s, detector), a)
+        for a, q in zip(paths.attenuation, paths.exit_azimuth)
+    ]
     return terms + [paths.residual[..., None, :]]

@@ -104,6 +104,7 @@ def _log_i0e_coefficients(degree: int = 10):
     The fits are good to 6e-8; evaluated in float32 the max |error| against scipy is 5e-7
     (jax's float32 i0e: 4e-7), the rounding of log(2 pi x) (tests/test_bcsdf.py).
     """
+
     def fit(lo, hi, fn):
         k = np.arange(8 * (degree + 1))
         z = lo + 0.5 * (hi - lo) * (1.0 - np.cos(np.pi * (k + 0.5) / k.size))
@@ -112,7 +113,14 @@ def _log_i0e_coefficients(degree: int = 10):
 
     y_max, t_max = 0.25 * _LOG_I0E_SPLIT**2, 1.0 / _LOG_I0E_SPLIT
     small = fit(0.0, y_max, lambda y: _log_i0e_reference(2.0 * np.sqrt(y)) + 2.0 * np.sqrt(y))
-    large = fit(0.0, t_max, lambda t: _log_i0e_reference(1.0 / np.maximum(t, 1e-300)) + 0.5 * np.log(2.0 * np.pi / np.maximum(t, 1e-300)))
+    large = fit(
+        0.0,
+        t_max,
+        lambda t: (
+            _log_i0e_reference(1.0 / np.maximum(t, 1e-300))
+            + 0.5 * np.log(2.0 * np.pi / np.maximum(t, 1e-300))
+        ),
+    )
     return small, large
 
 
@@ -284,8 +292,9 @@ def cos_from_sin(sin_x):
     return safe_sqrt(1.0 - sin_x * sin_x)
 
 
-def longitudinal_terms(beta_m, alpha, sin_theta_o, cos_theta_o, sin_theta_i, cos_theta_i, *, p_max: int,
-                       longitudinal: str):
+def longitudinal_terms(
+    beta_m, alpha, sin_theta_o, cos_theta_o, sin_theta_i, cos_theta_i, *, p_max: int, longitudinal: str
+):
     """[M_0, ..., M_{p_max-1}, M_residual], each of the samples' shape (no channel axis).
 
     Lobe p < p_max has the variance v_0 lobe_variance_factor(p) and theta_o tilted by

@@ -103,7 +103,11 @@ def roots(p: int, phi, eta_p, *, cubic=False):
     # Without an interior critical point the whole range is one branch, so that a root at
     # gamma = 0 is not counted by two branches that share it.
     split = g_c > 0
-    brackets = [(-half_pi, jnp.where(split, -g_c, half_pi)), (-g_c, g_c), (g_c, jnp.where(split, half_pi, g_c))]
+    brackets = [
+        (-half_pi, jnp.where(split, -g_c, half_pi)),
+        (-g_c, g_c),
+        (g_c, jnp.where(split, half_pi, g_c)),
+    ]
     out = []
     for lo, hi in brackets:
         phi_lo = _phi(p, lo, eta_p, cubic)[0]
@@ -148,8 +152,9 @@ def _bravais(eta, cos_theta_o):
     return jnp.sqrt(1.0 + (eta * eta - 1.0) / jnp.maximum(cos_theta_o * cos_theta_o, eps))
 
 
-def far_roots(eta, sigma_a, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caustic=True, order=64,
-              eta_trt=None):
+def far_roots(
+    eta, sigma_a, sin_theta_o, cos_theta_o, phi, *, p_max, cubic=False, caustic=True, order=64, eta_trt=None
+):
     """[N_p A_p integrated over h, by Marschner's root sum] per lobe, and the residual.
 
     Each term has shape (..., C). The residual (1/2 int A_res dh) / (2 pi) is smooth in h
@@ -202,7 +207,9 @@ def _caustic(n, phi, eta_p, cubic, a_p):
     # floor only acts where the min() below already clips Delta h to Delta h_M, and the
     # double where keeps the unused branch's derivative finite.
     d2 = jnp.maximum(jnp.where(below, jnp.abs(d2), 1.0), 1e-6)
-    delta_h = jnp.where(below, jnp.minimum(CAUSTIC_LIMIT, 2.0 * jnp.sqrt(2.0 * CAUSTIC_WIDTH / d2)), CAUSTIC_LIMIT)
+    delta_h = jnp.where(
+        below, jnp.minimum(CAUSTIC_LIMIT, 2.0 * jnp.sqrt(2.0 * CAUSTIC_WIDTH / d2)), CAUSTIC_LIMIT
+    )
     t = jnp.where(below, 1.0, 1.0 - _smoothstep(2.0, 2.0 + CAUSTIC_FADE, eta_p))
     phi_c = jnp.where(below, wrap_angle(_phi(2, g_c, eta_p, cubic)[0]), 0.0)
     g_minus = _gauss(wrap_angle(phi - phi_c), CAUSTIC_WIDTH)

@@ -124,7 +124,11 @@ def value_problems(values: dict, prefix: str = "", names: dict = None):
     ``names[key]``) and its range; keys not in the table are left to the caller.
     """
     names = names or {}
-    found = (range_problem(v, VALUE_RANGES[k], names.get(k, prefix + k)) for k, v in values.items() if k in VALUE_RANGES)
+    found = (
+        range_problem(v, VALUE_RANGES[k], names.get(k, prefix + k))
+        for k, v in values.items()
+        if k in VALUE_RANGES
+    )
     return [m for m in found if m]
 
 

@@ -171,6 +171,7 @@ def _atan2_jvp(fn):
         r2 = x * x + y * y
         nonzero = r2 > 0
         return fn(y, x), jnp.where(nonzero, (x * dy - y * dx) / jnp.where(nonzero, r2, 1.0), 0.0)
+
     return jvp
 
 

@@ -116,8 +116,19 @@ def _pick(index, options):
     return out
 
 
-def sample_lobe(params: HairParams, sin_theta_o, cos_theta_o, h, p, u_cone, u_cone_phi, u_azimuth, *, p_max,
-                exit_azimuths=None):
+def sample_lobe(
+    params: HairParams,
+    sin_theta_o,
+    cos_theta_o,
+    h,
+    p,
+    u_cone,
+    u_cone_phi,
+    u_azimuth,
+    *,
+    p_max,
+    exit_azimuths=None,
+):
     """Draw (sin theta_i, cos theta_i, dphi = phi_i - phi_o) from lobe ``p`` (an int array).
 
     The lobe's parameters (v_p, the tilted theta_o^(p), Phi(p, h)) are selected first and the
@@ -147,7 +158,9 @@ def sample_lobe(params: HairParams, sin_theta_o, cos_theta_o, h, p, u_cone, u_co
     eps = jnp.finfo(jnp.result_type(u_azimuth, 1.0)).eps
     x = sample_trimmed_logistic(jnp.clip(u_azimuth, eps, 1.0 - eps), azimuthal_scale(params.beta_n))
     if exit_azimuths is None:
-        exit_azimuths = [exit_azimuth_kernel(k, h, sin_theta_o, cos_theta_o, params.eta) for k in range(p_max)]
+        exit_azimuths = [
+            exit_azimuth_kernel(k, h, sin_theta_o, cos_theta_o, params.eta) for k in range(p_max)
+        ]
     phi_p = _pick(p, list(exit_azimuths) + [0.0])
     dphi = jnp.where(p == p_max, TWO_PI * u_azimuth, phi_p + x)
     return sin_i, cos_i, dphi
@@ -159,7 +172,9 @@ def direction_from_angles(sin_theta, cos_theta, phi):
     return jnp.stack([sin_theta, cos_theta * jnp.cos(phi), cos_theta * jnp.sin(phi)], axis=-1)
 
 
-def mixture_terms(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, *, p_max, longitudinal, pdf_longitudinal="exact"):
+def mixture_terms(
+    params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, *, p_max, longitudinal, pdf_longitudinal="exact"
+):
     """(pdf, S): the mixture density sum_p a_p M_p N_p and the bracket S of the model.
 
     The density is y(S') / sum_p y(A_p), S' the bracket with the lobe ``pdf_longitudinal``:
@@ -167,11 +182,22 @@ def mixture_terms(params: HairParams, sin_o, cos_o, sin_i, cos_i, phi, h, *, p_m
     approximation, which its sampler does not realise exactly). ``longitudinal`` is the
     model's lobe in S. Both share the azimuthal terms A_p N_p.
     """
-    an = attenuated_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h, p_max=p_max,
-                                    detector="logistic")
+    an = attenuated_azimuthal_terms(
+        params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h, p_max=p_max, detector="logistic"
+    )
     y = attenuation_luminance(params, sin_o, cos_o, h, p_max=p_max)
-    return mixture_from(params, an, y, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal,
-                        pdf_longitudinal=pdf_longitudinal)
+    return mixture_from(
+        params,
+        an,
+        y,
+        sin_o,
+        cos_o,
+        sin_i,
+        cos_i,
+        p_max=p_max,
+        longitudinal=longitudinal,
+        pdf_longitudinal=pdf_longitudinal,
+    )
 
 
 def traced_mixture(params: HairParams, lobes, sin_o, cos_o, sin_i, cos_i, phi, *, p_max, longitudinal):
@@ -184,12 +210,15 @@ def traced_mixture(params: HairParams, lobes, sin_o, cos_o, sin_i, cos_i, phi, *
     return mixture_from(params, an, y, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal)
 
 
-def mixture_from(params: HairParams, an, y, sin_o, cos_o, sin_i, cos_i, *, p_max, longitudinal, pdf_longitudinal="exact"):
+def mixture_from(
+    params: HairParams, an, y, sin_o, cos_o, sin_i, cos_i, *, p_max, longitudinal, pdf_longitudinal="exact"
+):
     """(pdf, S) from the azimuthal terms [A_p N_p] ``an`` and the lobes' luminances ``y``."""
 
     def bracket(kind):
-        m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max,
-                               longitudinal=kind)
+        m = longitudinal_terms(
+            params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=kind
+        )
         return lobe_sum(m, an, True)
 
     s_pdf = bracket(pdf_longitudinal)
@@ -203,13 +232,23 @@ def _traced_mixture_over(params, section, wo, sin_o, cos_o, sin_i, cos_i, phi, h
 
     def evaluate(w, e):
         lobes = traced_lobes(params, cos_o, h, w, e, p_max=p_max)
-        return traced_mixture(params, lobes, sin_o, cos_o, sin_i, cos_i, phi, p_max=p_max, longitudinal=longitudinal)
+        return traced_mixture(
+            params, lobes, sin_o, cos_o, sin_i, cos_i, phi, p_max=p_max, longitudinal=longitudinal
+        )
 
     return over_section(section, params, wo, (sin_o, sin_i, h), evaluate)
 
 
-def pdf(params: HairParams, wo: Direction, wi: Direction, h: Offset, *, p_max: int = 3,
-        longitudinal: str = "exact", cross_section=Circle()) -> PerSample:
+def pdf(
+    params: HairParams,
+    wo: Direction,
+    wi: Direction,
+    h: Offset,
+    *,
+    p_max: int = 3,
+    longitudinal: str = "exact",
+    cross_section=Circle(),
+) -> PerSample:
     """Density of the directions :func:`sample` draws, per unit solid angle of wi, shape (...).
 
     pdf(wi) = sum_p a_p M_p(theta_i; theta_o^(p)) N_p(phi) with d'Eon's exact M_p (module doc).
@@ -233,10 +272,23 @@ def pdf(params: HairParams, wo: Direction, wi: Direction, h: Offset, *, p_max: i
     sin_o, cos_o, phi_o = direction_angles(wo)
     sin_i, cos_i, phi_i = direction_angles(wi)
     if traced:
-        density, _ = _traced_mixture_over(params, validated(cross_section), wo, sin_o, cos_o, sin_i, cos_i,
-                                          phi_i - phi_o, h, p_max=p_max, longitudinal="exact")
+        density, _ = _traced_mixture_over(
+            params,
+            validated(cross_section),
+            wo,
+            sin_o,
+            cos_o,
+            sin_i,
+            cos_i,
+            phi_i - phi_o,
+            h,
+            p_max=p_max,
+            longitudinal="exact",
+        )
         return density
-    density, _ = mixture_terms(params, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o, h, p_max=p_max, longitudinal="exact")
+    density, _ = mixture_terms(
+        params, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o, h, p_max=p_max, longitudinal="exact"
+    )
     return density
 
 
@@ -259,8 +311,16 @@ def _chosen_orientation(section, params, wo, shape, u0):
     return Vec(pick(w.y), pick(w.z)), u0
 
 
-def sample(params: HairParams, wo: Direction, h: Offset, u: Uniforms, *, p_max: int = 3,
-           longitudinal: str = "exact", cross_section=Circle()) -> tuple[UnitVector, PerSample, PerChannel]:
+def sample(
+    params: HairParams,
+    wo: Direction,
+    h: Offset,
+    u: Uniforms,
+    *,
+    p_max: int = 3,
+    longitudinal: str = "exact",
+    cross_section=Circle(),
+) -> tuple[UnitVector, PerSample, PerChannel]:
     """Importance-sample wi for the near-field BCSDF (pbrt-v4 ``HairBxDF::Sample_f``).
 
     Args:
@@ -297,19 +357,42 @@ def sample(params: HairParams, wo: Direction, h: Offset, u: Uniforms, *, p_max: 
         w, u0 = _chosen_orientation(section, params, wo, shape, u[..., 0])
         attenuations, exit_azimuths = traced_lobes(params, cos_o, h, w, section, p_max=p_max)
         p = choose_lobe(u0, normalised([luminance(a) for a in attenuations]))
-        sin_i, cos_i, dphi = sample_lobe(params, sin_o, cos_o, h, p, u[..., 1], u[..., 2], u[..., 3], p_max=p_max,
-                                         exit_azimuths=exit_azimuths)
+        sin_i, cos_i, dphi = sample_lobe(
+            params,
+            sin_o,
+            cos_o,
+            h,
+            p,
+            u[..., 1],
+            u[..., 2],
+            u[..., 3],
+            p_max=p_max,
+            exit_azimuths=exit_azimuths,
+        )
     else:
         probabilities = lobe_probabilities(params, sin_o, cos_o, h, p_max=p_max)
         p = choose_lobe(u[..., 0], probabilities)
-        sin_i, cos_i, dphi = sample_lobe(params, sin_o, cos_o, h, p, u[..., 1], u[..., 2], u[..., 3], p_max=p_max)
+        sin_i, cos_i, dphi = sample_lobe(
+            params, sin_o, cos_o, h, p, u[..., 1], u[..., 2], u[..., 3], p_max=p_max
+        )
     wi = direction_from_angles(sin_i, cos_i, phi_o + dphi)
 
     # Evaluate from wi itself, exactly as `pdf` does, so that the two agree to rounding.
     sin_i, cos_i, phi_i = direction_angles(wi)
     if traced:
-        density, s_model = _traced_mixture_over(params, section, wo, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o, h,
-                                                p_max=p_max, longitudinal=longitudinal)
+        density, s_model = _traced_mixture_over(
+            params,
+            section,
+            wo,
+            sin_o,
+            cos_o,
+            sin_i,
+            cos_i,
+            phi_i - phi_o,
+            h,
+            p_max=p_max,
+            longitudinal=longitudinal,
+        )
     else:
         density, s_model = mixture_terms(
             params, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o, h, p_max=p_max, longitudinal=longitudinal

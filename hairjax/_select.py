@@ -73,8 +73,10 @@ class ModelConfig(NamedTuple):
     def __call__(self, params: HairParams, wo, wi, h=None):
         """Evaluate this configuration (inputs cast to its precision)."""
         if self.dtype == "float64" and not _x64():
-            raise ValueError("this configuration computes in float64, which needs jax_enable_x64: call "
-                             "jax.config.update('jax_enable_x64', True) at startup, or use dtype='float32'")
+            raise ValueError(
+                "this configuration computes in float64, which needs jax_enable_x64: call "
+                "jax.config.update('jax_enable_x64', True) at startup, or use dtype='float32'"
+            )
         cast = lambda x: jnp.asarray(x, self.dtype)  # noqa: E731
         params = jax.tree_util.tree_map(cast, params)
         if self.field == "near":
@@ -191,7 +193,9 @@ def _params_from_ranges(ranges: dict, pick):
 def sample_params(ranges: dict, n: int, seed: int = 0):
     """n HairParams drawn uniformly from ``ranges`` (field -> (lo, hi); sigma_a may give (3,) bounds)."""
     rng = np.random.default_rng(seed)
-    return [_params_from_ranges(ranges, lambda _, lo, hi: lo + (hi - lo) * rng.random(lo.shape)) for _ in range(n)]
+    return [
+        _params_from_ranges(ranges, lambda _, lo, hi: lo + (hi - lo) * rng.random(lo.shape)) for _ in range(n)
+    ]
 
 
 def corner_params(ranges: dict):
@@ -200,6 +204,7 @@ def corner_params(ranges: dict):
     quadrature order aliases, and light fibers where high p_max matters: random draws can
     miss them (a far-field choice made without them failed its tolerance on held-out draws,
     experiments/select_examples.py)."""
+
     def corner(sigma_end):
         def pick(name, lo, hi):
             if name in ("beta_m", "beta_n"):
@@ -207,6 +212,7 @@ def corner_params(ranges: dict):
             if name == "sigma_a":
                 return lo if sigma_end == 0 else hi
             return 0.5 * (lo + hi)
+
         return _params_from_ranges(ranges, pick)
 
     return [corner(0), corner(1)] if "sigma_a" in ranges else [corner(0)]
@@ -238,7 +244,9 @@ def _cast(config: ModelConfig, params, wo, wi, h):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, config.dtype), (params, wo, wi, h))
 
 
-def model_error(config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor: float = 1e-3, stop_above=None) -> float:
+def model_error(
+    config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor: float = 1e-3, stop_above=None
+) -> float:
     """Max relative error (with ``floor``) of ``config`` against the reference over the samples.
 
     Near field: all samples in one call (parameters stacked on a leading axis). Far field:
@@ -293,7 +301,10 @@ def _as_list(params):
     if len(sizes) > 1:
         raise ValueError(f"params has inconsistent batch sizes {sorted(sizes)}")
     n = sizes.pop()
-    return [HairParams(**{k: (getattr(params, k)[i] if b else getattr(params, k)) for k, b in batched.items()}) for i in range(n)]
+    return [
+        HairParams(**{k: (getattr(params, k)[i] if b else getattr(params, k)) for k, b in batched.items()})
+        for i in range(n)
+    ]
 
 
 def select_model(
@@ -340,7 +351,9 @@ def select_model(
     if params is None:
         params_list = [HairParams()]
     elif isinstance(params, dict):
-        params_list = corner_params(params) + sample_params(params, samples, seed)  # corners first: see model_error
+        params_list = corner_params(params) + sample_params(
+            params, samples, seed
+        )  # corners first: see model_error
     else:
         params_list = _as_list(params)
     wo, wi, h = probe_pairs(pairs, seed)
@@ -367,14 +380,24 @@ def select_model(
     for c in pool:
         if len(passing) >= time_best or _proxy_cost(c) > 2.0 * best_proxy:
             break
-        e = errors[c] if c in errors else model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+        e = (
+            errors[c]
+            if c in errors
+            else model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+        )
         if e <= target:  # evaluated on every sample (a rejected candidate's error may be partial)
             errors[c] = e
             passing.append(c)
             best_proxy = min(best_proxy, _proxy_cost(c))
     if not passing:
-        hint = "" if _x64() else ("; float64 candidates need jax_enable_x64 "
-                                  "(jax.config.update('jax_enable_x64', True) at startup)")
+        hint = (
+            ""
+            if _x64()
+            else (
+                "; float64 candidates need jax_enable_x64 "
+                "(jax.config.update('jax_enable_x64', True) at startup)"
+            )
+        )
         raise ValueError(f"no candidate reaches {target:.2e} (safety * tolerance) on these parameters{hint}")
     dflt = ModelConfig(field, **dict(DEFAULT_NEAR if field == "near" else DEFAULT_FAR, dtype=dtypes[-1]))
     timed = sorted((measure_cost(c, params_list[0], pairs=time_pairs), c) for c in passing)

@@ -77,9 +77,19 @@ def scan_geometry(
     label per scan) and ``kind`` (0 azimuthal, 1 incidence plane).
     """
     if rotations_deg is not None:
-        sets = [scan_geometry(theta_i_deg=theta_i_deg, phi_i_deg=phi_i_deg, cone_offsets_deg=cone_offsets_deg,
-                              n_phi=n_phi, plane=plane, n_theta=n_theta, theta_o_max_deg=theta_o_max_deg,
-                              exclude_deg=exclude_deg) for _ in np.atleast_1d(rotations_deg)]
+        sets = [
+            scan_geometry(
+                theta_i_deg=theta_i_deg,
+                phi_i_deg=phi_i_deg,
+                cone_offsets_deg=cone_offsets_deg,
+                n_phi=n_phi,
+                plane=plane,
+                n_theta=n_theta,
+                theta_o_max_deg=theta_o_max_deg,
+                exclude_deg=exclude_deg,
+            )
+            for _ in np.atleast_1d(rotations_deg)
+        ]
         for g, r in zip(sets, np.atleast_1d(rotations_deg)):
             if not math.isfinite(float(r)):
                 raise ValueError(f"rotations_deg entries must be finite, got {r!r}")
@@ -130,12 +140,21 @@ def _sample_section(cross_section, geometry, sl):
     """The section of the samples ``sl``, with the rig's rotation added ((n, 1) rotations)."""
     if isinstance(cross_section, Circle) or cross_section.random_orientation or "rotation" not in geometry:
         return cross_section
-    rotation = cross_section.rotation + jnp.asarray(np.asarray(geometry["rotation"], dtype=float)[sl][:, None])
+    rotation = cross_section.rotation + jnp.asarray(
+        np.asarray(geometry["rotation"], dtype=float)[sl][:, None]
+    )
     return Ellipse(cross_section.a, cross_section.b, rotation, orientations=cross_section.orientations)
 
 
-def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="quadrature", order=256,
-                 cross_section=Circle()):
+def model_values(
+    params: HairParams,
+    geometry,
+    *,
+    aperture_deg=0.5,
+    azimuthal="quadrature",
+    order=256,
+    cross_section=Circle(),
+):
     """Clean model readings ``bcsdf_far(params, wo, wi, cross_section=)`` averaged over the aperture, (N, C).
 
     The default, 256 Gauss-Legendre nodes, agrees with ``azimuthal="reference"`` to ~1e-12
@@ -157,8 +176,14 @@ def model_values(params: HairParams, geometry, *, aperture_deg=0.5, azimuthal="q
         sl = np.arange(start, start + chunk) % n
         wo = offset_directions(to[sl], po[sl], r, psi)
         wi = np.broadcast_to(np.asarray(direction(ti[sl], pi_[sl]))[:, None, :], wo.shape)
-        f = _far_jit(params, jnp.asarray(wo, dtype), jnp.asarray(wi, dtype), azimuthal=azimuthal, order=order,
-                     cross_section=_sample_section(cross_section, geometry, sl))
+        f = _far_jit(
+            params,
+            jnp.asarray(wo, dtype),
+            jnp.asarray(wi, dtype),
+            azimuthal=azimuthal,
+            order=order,
+            cross_section=_sample_section(cross_section, geometry, sl),
+        )
         out.append(np.einsum("nsc,s->nc", np.asarray(f, dtype=float), w)[: min(chunk, n - start)])
     return np.concatenate(out, axis=0)
 
@@ -207,7 +232,9 @@ def add_noise(
     if extra_sigma is not None:
         var = var + np.asarray(extra_sigma, dtype=float) ** 2
     sigma = np.sqrt(var)
-    noisy = clean + rel * clean * rng.standard_normal(clean.shape) + add * peak * rng.standard_normal(clean.shape)
+    noisy = (
+        clean + rel * clean * rng.standard_normal(clean.shape) + add * peak * rng.standard_normal(clean.shape)
+    )
     if frac > 0:
         bad = rng.uniform(size=clean.shape[0]) < frac
         lo, hi = outlier_factor
@@ -217,8 +244,14 @@ def add_noise(
             "some readings have sigma = 0 (a clean value of 0 with no additive noise): set noise_additive > 0"
         )
     return Measurements(
-        geometry["theta_i"], geometry["phi_i"], geometry["theta_o"], geometry["phi_o"],
-        scale * noisy, scale * sigma, channels=channels, rotation=geometry.get("rotation"),
+        geometry["theta_i"],
+        geometry["phi_i"],
+        geometry["theta_o"],
+        geometry["phi_o"],
+        scale * noisy,
+        scale * sigma,
+        channels=channels,
+        rotation=geometry.get("rotation"),
     )
 
 
@@ -278,8 +311,14 @@ def simulate(
         channels = ("r", "g", "b")
     extra = None
     if source == "model":
-        clean = model_values(params, geometry, aperture_deg=aperture_deg, azimuthal=azimuthal, order=order,
-                             cross_section=cross_section)
+        clean = model_values(
+            params,
+            geometry,
+            aperture_deg=aperture_deg,
+            azimuthal=azimuthal,
+            order=order,
+            cross_section=cross_section,
+        )
     elif roughness == "lobes":
         p_max = 3 if p_max is None else p_max
         if aperture_deg != 0:
@@ -287,10 +326,24 @@ def simulate(
         clean = lobe_values(params, geometry, rays=rays, p_max=p_max, cross_section=cross_section)
     else:
         clean, extra, _ = tracer_values(
-            params, geometry, aperture_deg=aperture_deg, rays=rays, p_max=4 if p_max is None else p_max,
-            tilt_std_deg=tilt_std_deg, azimuthal_std_deg=azimuthal_std_deg, seed=seed, cross_section=cross_section,
+            params,
+            geometry,
+            aperture_deg=aperture_deg,
+            rays=rays,
+            p_max=4 if p_max is None else p_max,
+            tilt_std_deg=tilt_std_deg,
+            azimuthal_std_deg=azimuthal_std_deg,
+            seed=seed,
+            cross_section=cross_section,
         )
     return add_noise(
-        clean, noise_relative=noise_relative, noise_additive=noise_additive, scale=scale,
-        outlier_fraction=outlier_fraction, extra_sigma=extra, seed=seed + 1, channels=channels, geometry=geometry,
+        clean,
+        noise_relative=noise_relative,
+        noise_additive=noise_additive,
+        scale=scale,
+        outlier_fraction=outlier_fraction,
+        extra_sigma=extra,
+        seed=seed + 1,
+        channels=channels,
+        geometry=geometry,
     )

@@ -73,7 +73,9 @@ def _uniform_shape(wl: np.ndarray, name: str):
         )
     shape = SpectralShape(float(wl[0]), float(wl[-1]), float(interval))
     if len(shape.wavelengths) != wl.size or not np.allclose(shape.wavelengths, wl, rtol=0, atol=1e-6):
-        raise ValueError(f"{name} do not form a regular spectral shape: {wl[0]:g} to {wl[-1]:g} nm step {interval:g}")
+        raise ValueError(
+            f"{name} do not form a regular spectral shape: {wl[0]:g} to {wl[-1]:g} nm step {interval:g}"
+        )
     return shape
 
 
@@ -119,8 +121,11 @@ def white_balance(wavelengths) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         xyz = colour.sd_to_XYZ(
-            np.ones(wl.size), colour.MSDS_CMFS[OBSERVER], colour.SDS_ILLUMINANTS[ILLUMINANT],
-            method="Integration", shape=shape,
+            np.ones(wl.size),
+            colour.MSDS_CMFS[OBSERVER],
+            colour.SDS_ILLUMINANTS[ILLUMINANT],
+            method="Integration",
+            shape=shape,
         )
     return np.asarray(colour.XYZ_to_RGB(xyz / 100.0, COLOURSPACE), dtype=np.float64)
 

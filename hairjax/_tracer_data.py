@@ -96,8 +96,12 @@ def _mp(p, beta_m, alpha, theta_i, theta_o, *, tilt=True):
     v = _longitudinal_variance(beta_m) * ((1.0, 0.25)[p] if p < 2 else 4.0)
     t_o = theta_o + ((-2.0, 1.0, 4.0)[p] * alpha if (p < 3 and tilt) else 0.0)
     x = np.cos(theta_i) * np.abs(np.cos(t_o)) / v
-    return np.exp(-math.log(v) - math.log1p(-math.exp(-2.0 / v)) - (1.0 - x * v + np.sin(theta_i) * np.sin(t_o)) / v
-                  + np.log(i0e(x)))
+    return np.exp(
+        -math.log(v)
+        - math.log1p(-math.exp(-2.0 / v))
+        - (1.0 - x * v + np.sin(theta_i) * np.sin(t_o)) / v
+        + np.log(i0e(x))
+    )
 
 
 # --- Sections ----------------------------------------------------------------------------------
@@ -177,8 +181,16 @@ def tracer_values(
     eta = float(params.eta)
     sigma_a = np.asarray(params.sigma_a, dtype=float).reshape(-1)
     tilt_default, azim_default = roughness_as_spreads(params)
-    tilt_std = tilt_default if tilt_std_deg is None else math.radians(nonnegative_number(tilt_std_deg, "tilt_std_deg"))
-    azim_std = azim_default if azimuthal_std_deg is None else math.radians(nonnegative_number(azimuthal_std_deg, "azimuthal_std_deg"))
+    tilt_std = (
+        tilt_default
+        if tilt_std_deg is None
+        else math.radians(nonnegative_number(tilt_std_deg, "tilt_std_deg"))
+    )
+    azim_std = (
+        azim_default
+        if azimuthal_std_deg is None
+        else math.radians(nonnegative_number(azimuthal_std_deg, "azimuthal_std_deg"))
+    )
     a = math.radians(nonnegative_number(aperture_deg, "aperture_deg"))
     if a == 0.0:
         raise ValueError("aperture_deg must be > 0 for source='reference' (a histogram needs a bin)")
@@ -213,20 +225,28 @@ def tracer_values(
                 turn = np.pi * rng.uniform(size=m)
                 wo = _turn(wo, -turn)
                 weight = (_half_width(a_axis, b_axis, p_l - turn) / mean_width)[:, None]
-            res = reference.trace_all(wo, h, eta, np.tile(sigma_a, (m, 1)), p_max, shape=shape, alpha=alpha, tol=1e-3)
+            res = reference.trace_all(
+                wo, h, eta, np.tile(sigma_a, (m, 1)), p_max, shape=shape, alpha=alpha, tol=1e-3
+            )
             lost += float(np.sum((res.residual + res.remaining + res.lost) * weight)) / c
             for p in range(p_max):
                 d = res.direction[p] if not random else _turn(res.direction[p], turn)
                 thr = res.throughput[p] * weight
                 ok = np.all(np.isfinite(d), axis=-1) & np.any(thr > 0, axis=-1)
                 d, thr = d[ok], thr[ok]
-                si = np.clip(np.searchsorted(s_edges, np.clip(d[:, 0], -1.0, 1.0), side="right") - 1, 0, sin_bins - 1)
+                si = np.clip(
+                    np.searchsorted(s_edges, np.clip(d[:, 0], -1.0, 1.0), side="right") - 1, 0, sin_bins - 1
+                )
                 ph = np.arctan2(d[:, 2], d[:, 1])
                 pj = np.clip(np.searchsorted(p_edges, ph, side="right") - 1, 0, phi_bins - 1)
                 flat = si * phi_bins + pj
                 for ch in range(c):
-                    hist[..., ch] += np.bincount(flat, thr[:, ch], sin_bins * phi_bins).reshape(sin_bins, phi_bins)
-                    hist2[..., ch] += np.bincount(flat, thr[:, ch] ** 2, sin_bins * phi_bins).reshape(sin_bins, phi_bins)
+                    hist[..., ch] += np.bincount(flat, thr[:, ch], sin_bins * phi_bins).reshape(
+                        sin_bins, phi_bins
+                    )
+                    hist2[..., ch] += np.bincount(flat, thr[:, ch] ** 2, sin_bins * phi_bins).reshape(
+                        sin_bins, phi_bins
+                    )
         dropped.append(lost / rays)
         sel = np.nonzero((ti == t_l) & (pi_ == p_l))[0]
         # Aperture in sin(theta): overlap of each bin with [sin(t_o - a), sin(t_o + a)].
@@ -239,7 +259,10 @@ def tracer_values(
         k = _wrapped_gaussian(p_mid[None, :] - po[sel][:, None], std)
         # Separable read-out: (b @ hist) then the azimuthal kernel (BLAS, not a naive einsum).
         est = np.einsum("djc,dj->dc", (b @ hist.reshape(sin_bins, -1)).reshape(-1, phi_bins, c), k) / rays
-        est2 = np.einsum("djc,dj->dc", ((b**2) @ hist2.reshape(sin_bins, -1)).reshape(-1, phi_bins, c), k**2) / rays
+        est2 = (
+            np.einsum("djc,dj->dc", ((b**2) @ hist2.reshape(sin_bins, -1)).reshape(-1, phi_bins, c), k**2)
+            / rays
+        )
         var = np.maximum(est2 - est**2, 0.0) / rays
         # Where few or no rays landed the variance estimate is ~0, not the Poisson truth: floor
         # it at the reading one ray of throughput 0.1 would give (a zero count's 1-sigma scale).
@@ -247,18 +270,34 @@ def tracer_values(
         var = var + (one_ray**2)[:, None]
         factor = (np.cos(t_l) / np.cos(to[sel]))[:, None]
         if shape is not None and not random:
-            factor = factor * (_half_width(a_axis, b_axis, p_l) / _half_width(a_axis, b_axis, po[sel]))[:, None]
+            factor = (
+                factor * (_half_width(a_axis, b_axis, p_l) / _half_width(a_axis, b_axis, po[sel]))[:, None]
+            )
         value[sel] = est * factor
         mc_std[sel] = np.sqrt(var) * factor
-    info = {"tilt_std": tilt_std, "azimuthal_std": azim_std, "dropped": float(np.max(dropped)), "rays": rays, "p_max": p_max}
+    info = {
+        "tilt_std": tilt_std,
+        "azimuthal_std": azim_std,
+        "dropped": float(np.max(dropped)),
+        "rays": rays,
+        "p_max": p_max,
+    }
     return value, mc_std, info
 
 
 # --- "lobes": each detector direction traced as the incident one ------------------------------
 
 
-def lobe_values(params: HairParams, geometry, *, rays: int = 2048, p_max: int = 3, orientations: int = 64,
-                cross_section=Circle(), chunk: int = 400_000):
+def lobe_values(
+    params: HairParams,
+    geometry,
+    *,
+    rays: int = 2048,
+    p_max: int = 3,
+    orientations: int = 64,
+    cross_section=Circle(),
+    chunk: int = 400_000,
+):
     """Readings with the model's roughness lobes on the traced smooth fiber (point detectors), (N, C).
 
     See the module docstring. ``rays``: offsets per detector direction (the midpoint rule in
@@ -284,8 +323,9 @@ def lobe_values(params: HairParams, geometry, *, rays: int = 2048, p_max: int = 
         turns = np.pi * (np.arange(orientations) + 0.5) / orientations
     else:
         turns = np.zeros(1)
-    keys, inverse = np.unique(np.stack([to, local if not random else np.zeros_like(po)], -1), axis=0,
-                              return_inverse=True)
+    keys, inverse = np.unique(
+        np.stack([to, local if not random else np.zeros_like(po)], -1), axis=0, return_inverse=True
+    )
     inverse = inverse.reshape(-1)
     n_rays = turns.size * rays
     per_call = max(1, chunk // n_rays)
@@ -293,11 +333,17 @@ def lobe_values(params: HairParams, geometry, *, rays: int = 2048, p_max: int = 
     x_all = _wrap(pi_ - po)  # the scattered azimuth relative to the incident one (rotation-free)
     m_p = [_mp(p, beta_m, alpha, ti, to, tilt=p < p_max) for p in range(p_max + 1)]
     for start in range(0, keys.shape[0], per_call):
-        block = keys[start:start + per_call]
+        block = keys[start : start + per_call]
         wo = _direction(block[:, None, None, 0], block[:, None, None, 1] - turns[None, :, None])
         wo = np.broadcast_to(wo, (block.shape[0], turns.size, rays, 3)).reshape(-1, 3)
-        res = reference.trace_all(wo, np.tile(h, block.shape[0] * turns.size), eta, np.tile(sigma_a, (wo.shape[0], 1)),
-                                  p_max, shape=shape)
+        res = reference.trace_all(
+            wo,
+            np.tile(h, block.shape[0] * turns.size),
+            eta,
+            np.tile(sigma_a, (wo.shape[0], 1)),
+            p_max,
+            shape=shape,
+        )
         weight = np.broadcast_to(w_h, (block.shape[0], turns.size, rays)).copy()
         if random:
             width = _half_width(a_axis, b_axis, block[:, None, 1] - turns[None, :])  # (B, J)
@@ -306,7 +352,9 @@ def lobe_values(params: HairParams, geometry, *, rays: int = 2048, p_max: int = 
         thr = res.throughput.reshape(p_max, block.shape[0], -1, sigma_a.size)
         # (Where a path has no exit, total internal reflection, its throughput is 0.)
         exit_phi = np.nan_to_num(res.phi_diff).reshape(p_max, block.shape[0], -1)
-        residual = np.einsum("bk,bkc->bc", weight, (res.residual + res.remaining).reshape(block.shape[0], -1, sigma_a.size))
+        residual = np.einsum(
+            "bk,bkc->bc", weight, (res.residual + res.remaining).reshape(block.shape[0], -1, sigma_a.size)
+        )
         for j in range(block.shape[0]):
             sel = np.nonzero(inverse == start + j)[0]
             x = x_all[sel]

@@ -285,5 +285,7 @@ def raise_failed(failed, rerun):
         return
     k = int(bad[0])
     jax.block_until_ready(rerun(k))
-    raise RuntimeError(f"hairjax internal error: call {k} failed a deferred input check that passed when rerun with "
-                       "the check in the program; please report this")
+    raise RuntimeError(
+        f"hairjax internal error: call {k} failed a deferred input check that passed when rerun with "
+        "the check in the program; please report this"
+    )

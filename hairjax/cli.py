@@ -15,7 +15,6 @@ so only the first run of a configuration pays the compilation (tens of seconds).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -23,6 +22,8 @@ import os
 import sys
 import threading
 import time
+
+from . import _cli_parser
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_UNTRUSTWORTHY = 0, 1, 2, 3
 
@@ -135,7 +136,9 @@ def _parse_init(text):
         if not part.strip():
             continue
         if "=" not in part:
-            raise InputError(f"--init must be a JSON file or key=value pairs (e.g. eta=1.5,beta_m=0.3), got {part!r}")
+            raise InputError(
+                f"--init must be a JSON file or key=value pairs (e.g. eta=1.5,beta_m=0.3), got {part!r}"
+            )
         k, v = part.split("=", 1)
         k = k.strip()
         vals = _floats(v.replace(" ", ","), f"--init {k}")
@@ -175,10 +178,16 @@ def _print_result(result, truth=None, truth_scale=None, stream=None):
         file=stream,
     )
     if result.trustworthy and result.sigma_given:
-        print("verdict: trustworthy (converged, residuals consistent with the noise, all free parameters determined)", file=stream)
+        print(
+            "verdict: trustworthy (converged, residuals consistent with the noise, all free parameters determined)",
+            file=stream,
+        )
     elif result.trustworthy:
-        print("verdict: trustworthy as far as can be checked without sigma (converged, all free parameters "
-              "determined; the noise level was estimated from the residuals)", file=stream)
+        print(
+            "verdict: trustworthy as far as can be checked without sigma (converged, all free parameters "
+            "determined; the noise level was estimated from the residuals)",
+            file=stream,
+        )
     else:
         print("verdict: NOT trustworthy", file=stream)
     for w in result.warnings:
@@ -193,19 +202,33 @@ def cmd_fit(args, progress):
     if args.plot:
         _check_out_dir(args.plot, "--plot")
     data = io.read_measurements(args.data)
-    progress.say(f"read {args.data}: {data.num_samples} samples, channels {', '.join(data.channels)}"
-                 + ("" if data.sigma is not None else " (no sigma columns)"))
+    progress.say(
+        f"read {args.data}: {data.num_samples} samples, channels {', '.join(data.channels)}"
+        + ("" if data.sigma is not None else " (no sigma columns)")
+    )
     init = _parse_init(args.init)
     if isinstance(init, dict) and args.init is not None and os.path.exists(args.init):
         # A previous result's shape starts a fit of the same kind only.
-        keep = {"circle": (), "ellipse": ("aspect", "rotation_deg"), "random": ("aspect",)}[args.cross_section]
+        keep = {"circle": (), "ellipse": ("aspect", "rotation_deg"), "random": ("aspect",)}[
+            args.cross_section
+        ]
         init = {k: v for k, v in init.items() if k not in ("aspect", "rotation_deg") or k in keep}
     wavelengths = None if args.wavelengths is None else _floats(args.wavelengths, "--wavelengths")
     with progress.stage("fitting (the first run of a configuration also compiles it)"):
         result = fit(
-            data, init, free=args.free, solver=args.solver, loss=args.loss, loss_scale=args.loss_scale,
-            absorption=args.absorption, wavelengths=wavelengths, order=args.order, starts=args.starts,
-            max_steps=args.max_steps, aperture_deg=args.aperture, cross_section=args.cross_section,
+            data,
+            init,
+            free=args.free,
+            solver=args.solver,
+            loss=args.loss,
+            loss_scale=args.loss_scale,
+            absorption=args.absorption,
+            wavelengths=wavelengths,
+            order=args.order,
+            starts=args.starts,
+            max_steps=args.max_steps,
+            aperture_deg=args.aperture,
+            cross_section=args.cross_section,
         )
     io.write_result(args.out, result.to_dict())
     progress.say(f"wrote {args.out}")
@@ -237,11 +260,20 @@ def _params_from_args(args):
         sigma_a = [float(x) for x in np.asarray(sigma_a_from_melanin(float(eu), float(ph)))]
     # The library's own ranges (hairjax._params.VALUE_RANGES), checked here so that a bad value
     # is a usage error (exit 2) rather than the library's run-time error.
-    values = dict(eta=args.eta, sigma_a=sigma_a, beta_m=args.beta_m, beta_n=args.beta_n, scale=args.scale, alpha_deg=args.alpha_deg)
+    values = dict(
+        eta=args.eta,
+        sigma_a=sigma_a,
+        beta_m=args.beta_m,
+        beta_n=args.beta_n,
+        scale=args.scale,
+        alpha_deg=args.alpha_deg,
+    )
     problems = value_problems(values, names={k: "--" + k.replace("_", "-") for k in values})
     if problems:
         raise InputError("; ".join(problems))
-    return HairParams.from_degrees(eta=args.eta, sigma_a=sigma_a, beta_m=args.beta_m, beta_n=args.beta_n, alpha_deg=args.alpha_deg)
+    return HairParams.from_degrees(
+        eta=args.eta, sigma_a=sigma_a, beta_m=args.beta_m, beta_n=args.beta_n, alpha_deg=args.alpha_deg
+    )
 
 
 def _section_from_args(args):
@@ -273,25 +305,46 @@ def cmd_simulate(args, progress):
     aperture = args.aperture if args.aperture is not None else (0.0 if args.roughness == "lobes" else 0.5)
     try:
         geometry = scan_geometry(
-            theta_i_deg=_floats(args.theta_i, "--theta-i"), cone_offsets_deg=_floats(args.cone_offsets, "--cone-offsets"),
-            n_phi=args.n_phi, plane=not args.no_plane, n_theta=args.n_theta,
+            theta_i_deg=_floats(args.theta_i, "--theta-i"),
+            cone_offsets_deg=_floats(args.cone_offsets, "--cone-offsets"),
+            n_phi=args.n_phi,
+            plane=not args.no_plane,
+            n_theta=args.n_theta,
             rotations_deg=None if args.rotations is None else _floats(args.rotations, "--rotations"),
         )
     except ValueError as e:
         raise InputError(str(e)) from None
-    label = "tracing rays through the 3D fiber (hairjax.reference)" if args.source == "reference" else "evaluating the model"
+    label = (
+        "tracing rays through the 3D fiber (hairjax.reference)"
+        if args.source == "reference"
+        else "evaluating the model"
+    )
     with progress.stage(f"{label} for {geometry['theta_i'].size} readings"):
         try:
             data = simulate(
-                params, geometry, source=args.source, scale=args.scale, noise_relative=args.noise,
-                noise_additive=args.noise_additive, outlier_fraction=args.outliers, aperture_deg=aperture,
-                seed=args.seed, rays=args.rays or (2048 if args.roughness == "lobes" else 400_000),
-                cross_section=section, roughness=args.roughness,
+                params,
+                geometry,
+                source=args.source,
+                scale=args.scale,
+                noise_relative=args.noise,
+                noise_additive=args.noise_additive,
+                outlier_fraction=args.outliers,
+                aperture_deg=aperture,
+                seed=args.seed,
+                rays=args.rays or (2048 if args.roughness == "lobes" else 400_000),
+                cross_section=section,
+                roughness=args.roughness,
             )
         except ValueError as e:
             raise InputError(str(e)) from None
-    truth = {"eta": float(params.eta), "sigma_a": [float(x) for x in params.sigma_a], "beta_m": float(params.beta_m),
-             "beta_n": float(params.beta_n), "alpha_deg": args.alpha_deg, "scale": args.scale}
+    truth = {
+        "eta": float(params.eta),
+        "sigma_a": [float(x) for x in params.sigma_a],
+        "beta_m": float(params.beta_m),
+        "beta_n": float(params.beta_n),
+        "alpha_deg": args.alpha_deg,
+        "scale": args.scale,
+    }
     if args.aspect is not None:
         truth["cross_section"] = "random" if args.random_orientation else "ellipse"
         truth["aspect"] = args.aspect
@@ -328,7 +381,10 @@ def cmd_export(args, progress):
     else:
         sys.stdout.write(text)
     if not result.get("trustworthy", True):
-        progress.say("note: the fit in this result was marked NOT trustworthy: " + "; ".join(result.get("warnings", [])))
+        progress.say(
+            "note: the fit in this result was marked NOT trustworthy: "
+            + "; ".join(result.get("warnings", []))
+        )
     return EXIT_OK
 
 
@@ -343,114 +399,53 @@ def cmd_demo(args, progress):
         _check_out_dir(args.plot, "--plot")
     truth = brown_hair()
     geometry = scan_geometry()
-    label = "tracing rays through the 3D fiber (hairjax.reference)" if args.source == "reference" else "simulating"
-    with progress.stage(f"{label}: {geometry['theta_i'].size} readings of a brown hair, 1 % noise, unknown scale"):
-        data = simulate(truth, geometry, source=args.source, scale=BROWN_SCALE, noise_relative=0.01, seed=args.seed)
+    label = (
+        "tracing rays through the 3D fiber (hairjax.reference)"
+        if args.source == "reference"
+        else "simulating"
+    )
+    with progress.stage(
+        f"{label}: {geometry['theta_i'].size} readings of a brown hair, 1 % noise, unknown scale"
+    ):
+        data = simulate(
+            truth, geometry, source=args.source, scale=BROWN_SCALE, noise_relative=0.01, seed=args.seed
+        )
     if args.csv:
         io.write_measurements(args.csv, data, comments=["hairjax demo data"])
     t = time.perf_counter()
-    with progress.stage("fitting with no initial guess (the first call in a process also traces and compiles)"):
+    with progress.stage(
+        "fitting with no initial guess (the first call in a process also traces and compiles)"
+    ):
         fit(data, aperture_deg=0.5)
     first = time.perf_counter() - t
     t = time.perf_counter()
     with progress.stage("fitting again, as a compiled program"):
         result = fit(data, aperture_deg=0.5)
     wall = time.perf_counter() - t
-    print(f"\nhairjax demo: {data.num_samples} samples x {data.num_channels} channels from "
-          f"{'the 3D ray tracer' if args.source == 'reference' else 'the model'}; fit in {wall:.2f} s "
-          f"(first call in this process {first:.1f} s, including tracing and compilation)\n")
+    print(
+        f"\nhairjax demo: {data.num_samples} samples x {data.num_channels} channels from "
+        f"{'the 3D ray tracer' if args.source == 'reference' else 'the model'}; fit in {wall:.2f} s "
+        f"(first call in this process {first:.1f} s, including tracing and compilation)\n"
+    )
     _print_result(result, truth, BROWN_SCALE)
     if args.out:
         io.write_result(args.out, result.to_dict())
     if args.plot:
         with progress.stage(f"plotting {args.plot}"):
-            plot_fit(args.plot, data, result, title=f"hairjax demo: brown hair, {args.source} data, fit in {wall:.1f} s")
+            plot_fit(
+                args.plot,
+                data,
+                result,
+                title=f"hairjax demo: brown hair, {args.source} data, fit in {wall:.1f} s",
+            )
         print(f"\nfigure: {args.plot}")
     return EXIT_OK
 
 
-# --- Parser ---------------------------------------------------------------------------------
-
-
 def build_parser():
-    p = argparse.ArgumentParser(prog="hairjax", description="Fit hair-fiber scattering parameters to goniophotometer data.")
-    p.add_argument("--quiet", action="store_true", help="no progress messages")
-    p.add_argument("--debug", action="store_true", help="show tracebacks of unexpected errors")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    f = sub.add_parser("fit", help="fit a measurement CSV and write RESULT.json")
-    f.add_argument("data", help="measurement CSV (docs/fitting.md)")
-    f.add_argument("--out", required=True, help="result JSON (written atomically)")
-    f.add_argument("--free", default=None, help="comma-separated free parameters (default all): eta,sigma_a,beta_m,beta_n,alpha,scale "
-                   "(eumelanin,pheomelanin with --absorption melanin)")
-    f.add_argument("--init", default=None, help="start: a JSON file (a result or a dict) or key=value pairs, e.g. "
-                   "'eta=1.5,beta_m=0.3,alpha_deg=2,sigma_a=0.5 0.8 1.6'; fixed parameters take their value from here")
-    f.add_argument("--plot", default=None, help="write a PNG of data and fit")
-    f.add_argument("--solver", default="lm", choices=("lm", "gn", "dogleg", "bfgs"))
-    f.add_argument("--loss", default="linear", choices=("linear", "huber", "cauchy"), help="robust losses for outliers")
-    f.add_argument("--loss-scale", type=float, default=3.0, help="soft threshold of the robust loss, in sigmas")
-    f.add_argument("--absorption", default="sigma_a", choices=("sigma_a", "melanin"))
-    f.add_argument("--wavelengths", default=None, help="nm per channel, for --absorption melanin with spectral channels")
-    f.add_argument("--order", type=int, default=64, help="quadrature nodes over h (default 64; an elliptical section needs 256-512, "
-                   "docs/fitting.md §3)")
-    f.add_argument("--starts", type=int, default=3, help="solver starts (default 3)")
-    f.add_argument("--max-steps", type=int, default=256)
-    f.add_argument("--aperture", type=float, default=0.0, help="detector aperture radius to model, degrees (default 0)")
-    f.add_argument("--cross-section", default="circle", choices=("circle", "ellipse", "random"),
-                   help="the fiber's section: circle (default), ellipse (fits aspect and the mounting rotation; "
-                   "a rotation_deg column adds to it) or random (fits the aspect of a randomly oriented ellipse)")
-    f.add_argument("--strict", action="store_true", help="exit with status 3 if the fit is not trustworthy")
-    f.set_defaults(func=cmd_fit)
-
-    s = sub.add_parser("simulate", help="write synthetic goniophotometer readings as CSV")
-    s.add_argument("--out", required=True)
-    s.add_argument("--source", default="model", choices=("model", "reference"), help="the model, or the independent 3D ray tracer")
-    s.add_argument("--eta", type=float, default=1.55)
-    s.add_argument("--sigma-a", default=None, help="r,g,b absorption per unit radius (default: eumelanin 1.3)")
-    s.add_argument("--eumelanin", type=float, default=None)
-    s.add_argument("--pheomelanin", type=float, default=None)
-    s.add_argument("--beta-m", type=float, default=0.25)
-    s.add_argument("--beta-n", type=float, default=0.3)
-    s.add_argument("--alpha-deg", type=float, default=2.5)
-    s.add_argument("--scale", type=float, default=1.0, help="calibration factor applied to every reading")
-    s.add_argument("--noise", type=float, default=0.01, help="relative noise std (default 0.01)")
-    s.add_argument("--noise-additive", type=float, default=0.0, help="additive noise std as a fraction of the channel peak")
-    s.add_argument("--outliers", type=float, default=0.0, help="fraction of readings multiplied by 2..5")
-    s.add_argument("--aperture", type=float, default=None,
-                   help="detector aperture radius, degrees (default 0.5; 0 with --roughness lobes)")
-    s.add_argument("--aspect", type=float, default=None, help="an elliptical fiber: b / a of the equal-area ellipse")
-    s.add_argument("--rotation-deg", type=float, default=None, help="its rotation about the axis, degrees (default 0)")
-    s.add_argument("--random-orientation", action="store_true", help="the ellipse in the random orientation")
-    s.add_argument("--rotations", default=None, help="rig rotations of the fiber, degrees: the scans repeated at each "
-                   "(written as a rotation_deg column)")
-    s.add_argument("--roughness", default="spreads", choices=("spreads", "lobes"),
-                   help="--source reference: tilt and azimuthal spreads (default), or the model's lobes on the traced "
-                   "smooth fiber")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--theta-i", default="-40,-20,0,20,40", help="light inclinations, degrees")
-    s.add_argument("--cone-offsets", default="0,-10,10", help="azimuthal scans at theta_o = -theta_i + offset, degrees")
-    s.add_argument("--n-phi", type=int, default=90)
-    s.add_argument("--n-theta", type=int, default=60)
-    s.add_argument("--no-plane", action="store_true", help="no incidence-plane scans")
-    s.add_argument("--rays", type=int, default=None, help="--source reference: rays per light direction (default "
-                   "400000), or per detector direction with --roughness lobes (default 2048)")
-    s.set_defaults(func=cmd_simulate)
-
-    e = sub.add_parser("export", help="renderer input from RESULT.json")
-    e.add_argument("result")
-    e.add_argument("--to", required=True, choices=("pbrt", "mitsuba", "blender"))
-    e.add_argument("--out", default=None, help="file to write (default: stdout)")
-    e.add_argument("--wavelengths", default=None, help="nm per channel, for a spectral sigma_a")
-    e.set_defaults(func=cmd_export)
-
-    d = sub.add_parser("demo", help="simulate a brown hair, fit it, print true vs fitted, write a figure")
-    d.add_argument("--plot", default="hairjax-demo.png", help="figure to write (default hairjax-demo.png; '' for none)")
-    d.add_argument("--source", default="model", choices=("model", "reference"))
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--out", default=None, help="also write the result JSON")
-    d.add_argument("--csv", default=None, help="also write the simulated data")
-    d.set_defaults(func=cmd_demo)
-    return p
+    return _cli_parser.build_parser(
+        {"fit": cmd_fit, "simulate": cmd_simulate, "export": cmd_export, "demo": cmd_demo}
+    )
 
 
 def main(argv=None) -> int:
@@ -476,8 +471,11 @@ def main(argv=None) -> int:
             return EXIT_INPUT
         if args.debug:
             raise
-        print(f"hairjax {args.command}: unexpected error ({type(e).__name__}): {e}\n"
-              "  (rerun with --debug for the traceback)", file=sys.stderr)
+        print(
+            f"hairjax {args.command}: unexpected error ({type(e).__name__}): {e}\n"
+            "  (rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return EXIT_INTERNAL
 
 

@@ -65,10 +65,12 @@ def peer_angles(w):
 
 def _bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, *, bessel):
     """The cosine-weighted bracket of :func:`hairjax.bcsdf` (p_max = 3) from angles."""
-    m = longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=PBRT_P_MAX,
-                           longitudinal=bessel)
-    an = attenuated_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h,
-                                    p_max=PBRT_P_MAX, detector="logistic")
+    m = longitudinal_terms(
+        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=PBRT_P_MAX, longitudinal=bessel
+    )
+    an = attenuated_azimuthal_terms(
+        params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h, p_max=PBRT_P_MAX, detector="logistic"
+    )
     return lobe_sum(m, an, True)
 
 
@@ -110,7 +112,16 @@ def pbrt_pdf(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
     _check_bessel(bessel, PBRT_BESSEL)
     params, _, h, sin_o, cos_o, sin_i, cos_i, phi = _pbrt_angles(params, wo, wi, h)
     density, _ = mixture_terms(
-        params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max=PBRT_P_MAX, longitudinal=bessel, pdf_longitudinal=bessel
+        params,
+        sin_o,
+        cos_o,
+        sin_i,
+        cos_i,
+        phi,
+        h,
+        p_max=PBRT_P_MAX,
+        longitudinal=bessel,
+        pdf_longitudinal=bessel,
     )
     return density
 
@@ -176,7 +187,16 @@ def pbrt_sample_f(params: HairParams, wo, h, u2, *, bessel: str = "exact"):
     sin_i, cos_i, dphi = sample_lobe(params, sin_o, cos_o, h, p, u10, u11, u01, p_max=PBRT_P_MAX)
     wi = direction_from_angles(sin_i, cos_i, phi_o + dphi)
     density, _ = mixture_terms(
-        params, sin_o, cos_o, sin_i, cos_i, dphi, h, p_max=PBRT_P_MAX, longitudinal=bessel, pdf_longitudinal=bessel
+        params,
+        sin_o,
+        cos_o,
+        sin_i,
+        cos_i,
+        dphi,
+        h,
+        p_max=PBRT_P_MAX,
+        longitudinal=bessel,
+        pdf_longitudinal=bessel,
     )
     return wi, pbrt_f(params, wo, wi, h, bessel=bessel), density
 

@@ -73,8 +73,14 @@ def _values(source):
     if isinstance(source, FitResult):
         source = source.to_dict()
     if isinstance(source, HairParams):
-        return (float(source.eta), [float(x) for x in np.asarray(source.sigma_a).reshape(-1)], float(source.beta_m),
-                float(source.beta_n), math.degrees(float(source.alpha)), None)
+        return (
+            float(source.eta),
+            [float(x) for x in np.asarray(source.sigma_a).reshape(-1)],
+            float(source.beta_m),
+            float(source.beta_n),
+            math.degrees(float(source.alpha)),
+            None,
+        )
     if isinstance(source, dict):
         p = result_params(source)
         return p["eta"], p["sigma_a"], p["beta_m"], p["beta_n"], p["alpha_deg"], source.get("channels")
@@ -85,13 +91,19 @@ def _warn_circle_only(source, renderer):
     """A Python warning when the result's section is not the circle: ``renderer`` takes circles only."""
     from ._fit import FitResult
 
-    kind = source.cross_section if isinstance(source, FitResult) else (
-        source.get("cross_section", "circle") if isinstance(source, dict) else "circle")
+    kind = (
+        source.cross_section
+        if isinstance(source, FitResult)
+        else (source.get("cross_section", "circle") if isinstance(source, dict) else "circle")
+    )
     if kind != "circle":
         warnings.warn(
             f"the fitted cross-section ({kind}) is dropped: {renderer}'s hair model is circle-only; the export is the "
             "circle of equal area (sigma_a per its radius), which renders the elliptical fiber's lobes only "
-            "approximately", UserWarning, stacklevel=3)
+            "approximately",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def _wavelengths(sigma_a, channels, wavelengths):
@@ -105,7 +117,9 @@ def _wavelengths(sigma_a, channels, wavelengths):
     else:
         wl = None
     if wl is not None and len(wl) != len(sigma_a):
-        raise ValueError(f"wavelengths must have one entry per sigma_a channel ({len(sigma_a)}), got {len(wl)}")
+        raise ValueError(
+            f"wavelengths must have one entry per sigma_a channel ({len(sigma_a)}), got {len(wl)}"
+        )
     if wl is None and len(sigma_a) != 3:
         raise ValueError(
             f"sigma_a has {len(sigma_a)} channels: give wavelengths (nm) for a spectral export, or fit in RGB"
@@ -159,7 +173,9 @@ def to_mitsuba(source, *, wavelengths=None):
 
 def _blender_melanin(sigma_a):
     """Least squares (non-negative) Blender melanin inputs reproducing an RGB sigma_a, and the fit error."""
-    b = np.stack([np.asarray(BLENDER_EUMELANIN_SIGMA_A), np.asarray(BLENDER_PHEOMELANIN_SIGMA_A)], 1)  # (3, 2)
+    b = np.stack(
+        [np.asarray(BLENDER_EUMELANIN_SIGMA_A), np.asarray(BLENDER_PHEOMELANIN_SIGMA_A)], 1
+    )  # (3, 2)
     s = np.asarray(sigma_a, dtype=float)
     best = None
     for active in ((0, 1), (0,), (1,)):
@@ -282,8 +298,10 @@ def _huang_inputs(eta, sigma_a, beta_m, beta_n, alpha_deg, kind, aspect, rotatio
         "Absorption Coefficient is per curve radius = semi-major axis: the fitted sigma_a times aspect^-1/2.",
     ]
     if kind == "ellipse":
-        notes.append(f"Cycles puts the major axis along the curve normal: turn the normals by the fitted rotation "
-                     f"({rotation_deg:.4g} deg from the rig's y axis toward z) to match the measured orientation.")
+        notes.append(
+            f"Cycles puts the major axis along the curve normal: turn the normals by the fitted rotation "
+            f"({rotation_deg:.4g} deg from the rig's y axis toward z) to match the measured orientation."
+        )
     else:
         notes.append("Random orientation: leave Cycles' curve normals varying from fiber to fiber.")
     return inputs, notes
@@ -297,5 +315,10 @@ def export(source, to: str, *, wavelengths=None) -> str:
         return json.dumps(to_mitsuba(source, wavelengths=wavelengths), indent=2) + "\n"
     if to == "blender":
         b = to_blender(source)
-        return b["python"] + "\n\n# As data:\n# " + json.dumps({k: v for k, v in b.items() if k != "python"}) + "\n"
+        return (
+            b["python"]
+            + "\n\n# As data:\n# "
+            + json.dumps({k: v for k, v in b.items() if k != "python"})
+            + "\n"
+        )
     raise ValueError(f"to must be one of {FORMATS}, got {to!r}")

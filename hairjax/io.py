@@ -95,26 +95,38 @@ class Measurements(eqx.Module):
             value = value[..., None]
         self.value = value
         self.sigma = None if sigma is None else jnp.broadcast_to(jnp.asarray(sigma), value.shape)
-        self.rotation = None if rotation is None else jnp.broadcast_to(jnp.asarray(rotation), self.theta_i.shape)
+        self.rotation = (
+            None if rotation is None else jnp.broadcast_to(jnp.asarray(rotation), self.theta_i.shape)
+        )
         n = self.theta_i.shape
         for name in ("phi_i", "theta_o", "phi_o"):
             if getattr(self, name).shape != n:
-                raise ValueError(f"{name} must have the shape of theta_i {n}, got {getattr(self, name).shape}")
+                raise ValueError(
+                    f"{name} must have the shape of theta_i {n}, got {getattr(self, name).shape}"
+                )
         if value.shape[:-1] != n:
-            raise ValueError(f"value must have shape {n + (value.shape[-1],)} (samples, channels), got {value.shape}")
+            raise ValueError(
+                f"value must have shape {n + (value.shape[-1],)} (samples, channels), got {value.shape}"
+            )
         if channels is None:
-            channels = ("r", "g", "b") if value.shape[-1] == 3 else tuple(str(k) for k in range(value.shape[-1]))
+            channels = (
+                ("r", "g", "b") if value.shape[-1] == 3 else tuple(str(k) for k in range(value.shape[-1]))
+            )
         channels = tuple(str(c) for c in channels)
         if len(channels) != value.shape[-1]:
             raise ValueError(f"channels must name the {value.shape[-1]} channels of value, got {channels}")
         self.channels = channels
 
     @classmethod
-    def from_degrees(cls, theta_i, phi_i, theta_o, phi_o, value, sigma=None, *, channels=None, rotation_deg=None):
+    def from_degrees(
+        cls, theta_i, phi_i, theta_o, phi_o, value, sigma=None, *, channels=None, rotation_deg=None
+    ):
         """Construct from angles in degrees, as the CSV files hold them."""
         r = lambda x: np.deg2rad(np.asarray(x, dtype=float))  # noqa: E731
         rotation = None if rotation_deg is None else r(rotation_deg)
-        return cls(r(theta_i), r(phi_i), r(theta_o), r(phi_o), value, sigma, channels=channels, rotation=rotation)
+        return cls(
+            r(theta_i), r(phi_i), r(theta_o), r(phi_o), value, sigma, channels=channels, rotation=rotation
+        )
 
     @property
     def wi(self):
@@ -139,8 +151,14 @@ class Measurements(eqx.Module):
         index = np.asarray(index)
         t = lambda x: None if x is None else x[index]  # noqa: E731
         return Measurements(
-            t(self.theta_i), t(self.phi_i), t(self.theta_o), t(self.phi_o), t(self.value), t(self.sigma),
-            channels=self.channels, rotation=t(self.rotation),
+            t(self.theta_i),
+            t(self.phi_i),
+            t(self.theta_o),
+            t(self.phi_o),
+            t(self.value),
+            t(self.sigma),
+            channels=self.channels,
+            rotation=t(self.rotation),
         )
 
 
@@ -153,7 +171,11 @@ def stack(datasets):
     for k, d in enumerate(datasets[1:], 1):
         if (d.rotation is None) != (first.rotation is None):
             raise ValueError(f"datasets[{k}] and datasets[0] differ in having a per-row rotation")
-        if d.channels != first.channels or d.value.shape != first.value.shape or (d.sigma is None) != (first.sigma is None):
+        if (
+            d.channels != first.channels
+            or d.value.shape != first.value.shape
+            or (d.sigma is None) != (first.sigma is None)
+        ):
             raise ValueError(
                 f"datasets[{k}] has channels {d.channels}, value shape {d.value.shape}, "
                 f"sigma {'absent' if d.sigma is None else 'present'}; datasets[0] has {first.channels}, "
@@ -161,8 +183,13 @@ def stack(datasets):
             )
     arrays = lambda name: jnp.stack([getattr(d, name) for d in datasets])  # noqa: E731
     return Measurements(
-        arrays("theta_i"), arrays("phi_i"), arrays("theta_o"), arrays("phi_o"), arrays("value"),
-        None if first.sigma is None else arrays("sigma"), channels=first.channels,
+        arrays("theta_i"),
+        arrays("phi_i"),
+        arrays("theta_o"),
+        arrays("phi_o"),
+        arrays("value"),
+        None if first.sigma is None else arrays("sigma"),
+        channels=first.channels,
         rotation=None if first.rotation is None else arrays("rotation"),
     )
 
@@ -192,9 +219,11 @@ def _parse_header(fields, where):
             continue
         for prefix, table in (("value_", value_idx), ("sigma_", sigma_idx)):
             if name.startswith(prefix):
-                ch = name[len(prefix):]
+                ch = name[len(prefix) :]
                 if not _CHANNEL_RE.match(ch):
-                    problems.append(f"{where}: column {col} '{name}': channel name '{ch}' must be letters, digits, '_', '.', '-'")
+                    problems.append(
+                        f"{where}: column {col} '{name}': channel name '{ch}' must be letters, digits, '_', '.', '-'"
+                    )
                 elif ch not in table:
                     table[ch] = col - 1
                     if prefix == "value_":
@@ -213,7 +242,9 @@ def _parse_header(fields, where):
     if sigma_idx:
         for ch in channels:
             if ch not in sigma_idx:
-                problems.append(f"{where}: column 'sigma_{ch}' is missing (sigma columns must cover every channel or none)")
+                problems.append(
+                    f"{where}: column 'sigma_{ch}' is missing (sigma columns must cover every channel or none)"
+                )
     return angle_idx, value_idx, sigma_idx, channels, problems
 
 
@@ -246,7 +277,9 @@ def parse_measurements(text, *, source="<string>"):
             continue
         rows.append((line, fields))
     if header is None:
-        raise MeasurementFileError(source, ["no header line (expected theta_i,phi_i,theta_o,phi_o,value_<channel>,...)"])
+        raise MeasurementFileError(
+            source, ["no header line (expected theta_i,phi_i,theta_o,phi_o,value_<channel>,...)"]
+        )
     if problems:
         raise MeasurementFileError(source, problems)
     if not rows:
@@ -261,11 +294,15 @@ def parse_measurements(text, *, source="<string>"):
         for c, field in enumerate(fields):
             x = _number(field.strip())
             if x is None:
-                problems.append(f"line {line}, column {c + 1} '{names[c]}': '{field.strip()}' is not a number")
+                problems.append(
+                    f"line {line}, column {c + 1} '{names[c]}': '{field.strip()}' is not a number"
+                )
             elif not math.isfinite(x):
                 problems.append(f"line {line}, column {c + 1} '{names[c]}': {field.strip()} is not finite")
             elif names[c] in ("theta_i", "theta_o") and abs(x) > 90.0:
-                problems.append(f"line {line}, column {c + 1} '{names[c]}': {x:g} is outside [-90, 90] degrees")
+                problems.append(
+                    f"line {line}, column {c + 1} '{names[c]}': {x:g} is outside [-90, 90] degrees"
+                )
             elif names[c].startswith("sigma_") and not x > 0.0:
                 problems.append(f"line {line}, column {c + 1} '{names[c]}': {x:g} must be > 0")
             else:
@@ -276,8 +313,16 @@ def parse_measurements(text, *, source="<string>"):
     sigma = data[:, [sigma_idx[ch] for ch in channels]] if sigma_idx else None
     a = {k: data[:, i] for k, i in angle_idx.items()}
     rotation = data[:, names.index(ROTATION_COLUMN)] if ROTATION_COLUMN in names else None
-    return Measurements.from_degrees(a["theta_i"], a["phi_i"], a["theta_o"], a["phi_o"], value, sigma, channels=channels,
-                                     rotation_deg=rotation)
+    return Measurements.from_degrees(
+        a["theta_i"],
+        a["phi_i"],
+        a["theta_o"],
+        a["phi_o"],
+        value,
+        sigma,
+        channels=channels,
+        rotation_deg=rotation,
+    )
 
 
 def read_measurements(path):
@@ -295,9 +340,15 @@ def read_measurements(path):
 def format_measurements(data: Measurements, *, comments=()):
     """CSV text of ``data`` (angles in degrees, values with 17 significant digits)."""
     if data.value.ndim != 2:
-        raise ValueError(f"format_measurements takes one data set (value of shape (N, C)), got {data.value.shape}")
+        raise ValueError(
+            f"format_measurements takes one data set (value of shape (N, C)), got {data.value.shape}"
+        )
     angles = ANGLE_COLUMNS if data.rotation is None else ANGLE_COLUMNS + ("rotation",)
-    cols = list(ANGLE_COLUMNS) + ([] if data.rotation is None else [ROTATION_COLUMN]) + [f"value_{c}" for c in data.channels]
+    cols = (
+        list(ANGLE_COLUMNS)
+        + ([] if data.rotation is None else [ROTATION_COLUMN])
+        + [f"value_{c}" for c in data.channels]
+    )
     parts = [np.rad2deg(np.asarray(getattr(data, a), dtype=float))[:, None] for a in angles]
     parts.append(np.asarray(data.value, dtype=float))
     if data.sigma is not None:
@@ -369,7 +420,9 @@ def read_result(path):
         raise MeasurementFileError(path, [f"cannot read: {e.strerror or e}"]) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         where = f"line {e.lineno}, column {e.colno}: " if isinstance(e, json.JSONDecodeError) else ""
-        raise MeasurementFileError(path, [f"{where}not valid JSON ({e.msg if hasattr(e, 'msg') else e})"]) from None
+        raise MeasurementFileError(
+            path, [f"{where}not valid JSON ({e.msg if hasattr(e, 'msg') else e})"]
+        ) from None
     return check_result(result, source=path)
 
 
@@ -382,7 +435,9 @@ def check_result(result, *, source="<result>"):
     ok = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)  # noqa: E731
     kind = result.get("cross_section", "circle")
     if kind not in SECTION_KINDS:
-        raise MeasurementFileError(source, [f"cross_section must be one of {', '.join(SECTION_KINDS)}, got {kind!r}"])
+        raise MeasurementFileError(
+            source, [f"cross_section must be one of {', '.join(SECTION_KINDS)}, got {kind!r}"]
+        )
     for key in RESULT_PARAM_KEYS + RESULT_SHAPE_KEYS[kind]:
         if key not in p:
             problems.append(f"params.{key} is missing")
@@ -433,6 +488,10 @@ def params_from_result(result):
 
     p = result_params(result)
     params = HairParams.from_degrees(
-        eta=p["eta"], sigma_a=p["sigma_a"], beta_m=p["beta_m"], beta_n=p["beta_n"], alpha_deg=p["alpha_deg"],
+        eta=p["eta"],
+        sigma_a=p["sigma_a"],
+        beta_m=p["beta_m"],
+        beta_n=p["beta_n"],
+        alpha_deg=p["alpha_deg"],
     )
     return params, p["scale"]

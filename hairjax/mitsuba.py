@@ -180,7 +180,9 @@ def _kernels(bessel, melanin, random):
         u_lobe, u_azimuth = compat.demux_float(sample1)
         u = jnp.stack([u_lobe, sample2[0], sample2[1], u_azimuth], -1)
         u = jnp.clip(u, 0.0, 1.0 - jnp.finfo(u.dtype).epsneg)
-        l_, density, weight = _sample(params, v, h, u, longitudinal=bessel, cross_section=_section(random, aspect))
+        l_, density, weight = _sample(
+            params, v, h, u, longitudinal=bessel, cross_section=_section(random, aspect)
+        )
         # Back to Mitsuba's frame: swap x and y again.
         return l_[:, 1], l_[:, 0], l_[:, 2], density, weight[:, 0], weight[:, 1], weight[:, 2]
 
@@ -214,7 +216,9 @@ class HairjaxBSDF(mi.BSDF):
             raise ValueError(f"hairjax BSDF: bessel must be one of {BESSEL}, got {self.bessel!r}")
         self.cross_section = props.get("cross_section", "circle")
         if self.cross_section not in CROSS_SECTIONS:
-            raise ValueError(f"hairjax BSDF: cross_section must be one of {CROSS_SECTIONS}, got {self.cross_section!r}")
+            raise ValueError(
+                f"hairjax BSDF: cross_section must be one of {CROSS_SECTIONS}, got {self.cross_section!r}"
+            )
         aspect = float(props.get("aspect", 0.85))
         if not (math.isfinite(aspect) and 0.0 < aspect <= 1.0):
             raise ValueError(f"hairjax BSDF: aspect must be finite and in (0, 1], got {aspect!r}")

@@ -19,9 +19,6 @@ itself (sRGB-encoded for display).
 """
 
 import functools
-import math
-import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +36,7 @@ from ._color import (
     sigma_a_from_melanin,
 )
 from ._params import HairParams
+from ._plot_fit import plot_fit as plot_fit
 from ._spectral import encode_srgb, luminance_weights, spectrum_to_rgb, wavelength_display_colors
 
 __all__ = [
@@ -74,12 +72,16 @@ def _new_axes(ax, polar: bool):
 
 def _single_fiber(params: HairParams, wavelengths):
     c = params.sigma_a.shape[-1]
-    if params.sigma_a.ndim != 1 or any(jnp.ndim(x) for x in (params.eta, params.beta_m, params.beta_n, params.alpha)):
+    if params.sigma_a.ndim != 1 or any(
+        jnp.ndim(x) for x in (params.eta, params.beta_m, params.beta_n, params.alpha)
+    ):
         raise ValueError("plots take the parameters of one fiber (no batch axes)")
     if wavelengths is None and c not in (1, 3):
         raise ValueError(f"params.sigma_a has {c} channels: pass their wavelengths (nm) to plot a spectrum")
     if wavelengths is not None and len(np.ravel(wavelengths)) != c:
-        raise ValueError(f"wavelengths has {len(np.ravel(wavelengths))} entries but params.sigma_a has {c} channels")
+        raise ValueError(
+            f"wavelengths has {len(np.ravel(wavelengths))} entries but params.sigma_a has {c} channels"
+        )
 
 
 def _to_rgb(values, wavelengths):
@@ -113,12 +115,16 @@ def _channel_colors(n, wavelengths):
 
 @functools.partial(jax.jit, static_argnames=("p_max", "longitudinal", "detector", "residual"))
 def _far(params, wo, wi, *, p_max, longitudinal, detector, residual):
-    return bcsdf_far(params, wo, wi, p_max=p_max, longitudinal=longitudinal, detector=detector, residual=residual)
+    return bcsdf_far(
+        params, wo, wi, p_max=p_max, longitudinal=longitudinal, detector=detector, residual=residual
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("p_max", "longitudinal", "detector", "residual"))
 def _near(params, wo, wi, h, *, p_max, longitudinal, detector, residual):
-    return bcsdf(params, wo, wi, h, p_max=p_max, longitudinal=longitudinal, detector=detector, residual=residual)
+    return bcsdf(
+        params, wo, wi, h, p_max=p_max, longitudinal=longitudinal, detector=detector, residual=residual
+    )
 
 
 def _evaluate(params, wo, wi, h, *, p_max, longitudinal, detector, residual):
@@ -153,10 +159,19 @@ def _draw_curves(ax, angle, params, wo, wi, h, *, wavelengths, mode, p_max, long
     transform = np.sqrt if rscale == "sqrt" else (lambda x: x)
     drawn = []
     if mode == "channels":
-        values = _evaluate(params, wo, wi, h, p_max=p_max, longitudinal=longitudinal, detector=detector, residual=True)
+        values = _evaluate(
+            params, wo, wi, h, p_max=p_max, longitudinal=longitudinal, detector=detector, residual=True
+        )
         total = _luminance(values, wavelengths)
         # The total first and wide, the channels on top of it, thin.
-        ax.plot(angle, transform(np.clip(total, 0, None)), color=_fiber_display_color(params, wavelengths), lw=4.0, alpha=0.8, label="luminance Y, in the fiber's colour")
+        ax.plot(
+            angle,
+            transform(np.clip(total, 0, None)),
+            color=_fiber_display_color(params, wavelengths),
+            lw=4.0,
+            alpha=0.8,
+            label="luminance Y, in the fiber's colour",
+        )
         drawn.append(total)
         colors = _channel_colors(values.shape[-1], wavelengths)
         thin = 0.7 if values.shape[-1] > 3 else 1.2
@@ -166,10 +181,19 @@ def _draw_curves(ax, angle, params, wo, wi, h, *, wavelengths, mode, p_max, long
                 label = "RGB"[c]
             elif wavelengths is not None and c in (0, values.shape[-1] - 1):
                 label = f"{float(np.ravel(wavelengths)[c]):g} nm"
-            ax.plot(angle, transform(np.clip(values[:, c], 0, None)), color=colors[c], lw=thin, alpha=0.95, label=label)
+            ax.plot(
+                angle,
+                transform(np.clip(values[:, c], 0, None)),
+                color=colors[c],
+                lw=thin,
+                alpha=0.95,
+                label=label,
+            )
             drawn.append(values[:, c])
     else:
-        for name, style, lobe in zip(LOBE_NAMES, LOBE_STYLES, _lobes(params, wo, wi, h, longitudinal=longitudinal, detector=detector)):
+        for name, style, lobe in zip(
+            LOBE_NAMES, LOBE_STYLES, _lobes(params, wo, wi, h, longitudinal=longitudinal, detector=detector)
+        ):
             y = _luminance(lobe, wavelengths)
             color = _full_brightness(_to_rgb(lobe.sum(axis=0), wavelengths))
             ax.plot(angle, transform(np.clip(y, 0, None)), color=color, ls=style, lw=2.2, label=f"{name} (Y)")
@@ -236,10 +260,25 @@ def azimuthal_lobes(
     st, ct = np.sin(theta_o), np.cos(theta_o)
     wo = jnp.asarray([st, ct, 0.0], dtype)
     wi = jnp.asarray(np.stack([np.full_like(phi, -st), ct * np.cos(phi), ct * np.sin(phi)], axis=-1), dtype)
-    rmax = _draw_curves(ax, phi, params, wo, wi, h, wavelengths=wavelengths, mode=mode, p_max=p_max, longitudinal=longitudinal, detector=detector, rscale=rscale)
+    rmax = _draw_curves(
+        ax,
+        phi,
+        params,
+        wo,
+        wi,
+        h,
+        wavelengths=wavelengths,
+        mode=mode,
+        p_max=p_max,
+        longitudinal=longitudinal,
+        detector=detector,
+        rscale=rscale,
+    )
     ax.text(0.0, 0.75 * rmax, "to light", color="w", fontsize=7, ha="center", va="bottom")
     field = "far field" if h is None else f"near field, h = {float(h):g}"
-    _style_polar(ax, rmax, f"Azimuthal lobes, specular cone, theta_o = {np.degrees(theta_o):.0f} deg ({field})", rscale)
+    _style_polar(
+        ax, rmax, f"Azimuthal lobes, specular cone, theta_o = {np.degrees(theta_o):.0f} deg ({field})", rscale
+    )
     return ax
 
 
@@ -274,13 +313,36 @@ def longitudinal_lobes(
     psi = np.linspace(-np.pi, np.pi, num, endpoint=False) + np.pi / num
     wo = jnp.asarray([np.sin(theta_o), np.cos(theta_o), 0.0], dtype)
     wi = jnp.asarray(np.stack([np.sin(psi), np.cos(psi), np.zeros_like(psi)], axis=-1), dtype)
-    rmax = _draw_curves(ax, psi, params, wo, wi, h, wavelengths=wavelengths, mode=mode, p_max=p_max, longitudinal=longitudinal, detector=detector, rscale=rscale)
+    rmax = _draw_curves(
+        ax,
+        psi,
+        params,
+        wo,
+        wi,
+        h,
+        wavelengths=wavelengths,
+        mode=mode,
+        p_max=p_max,
+        longitudinal=longitudinal,
+        detector=detector,
+        rscale=rscale,
+    )
     top = 1.05 * rmax if rmax > 0 else 1.0
     ax.plot([np.pi / 2, -np.pi / 2], [top, top], color="0.8", lw=1.0, ls=(0, (1, 2)))  # the fiber axis
-    ax.annotate("", xy=(theta_o, 0.0), xytext=(theta_o, 0.95 * top), arrowprops=dict(arrowstyle="->", color="w", lw=1.2))
+    ax.annotate(
+        "",
+        xy=(theta_o, 0.0),
+        xytext=(theta_o, 0.95 * top),
+        arrowprops=dict(arrowstyle="->", color="w", lw=1.2),
+    )
     ax.text(np.pi / 2, 0.9 * top, "fiber axis", color="0.85", fontsize=7, ha="center")
     field = "far field" if h is None else f"near field, h = {float(h):g}"
-    _style_polar(ax, rmax, f"Longitudinal lobes, incidence plane, theta_o = {np.degrees(theta_o):.0f} deg ({field})", rscale)
+    _style_polar(
+        ax,
+        rmax,
+        f"Longitudinal lobes, incidence plane, theta_o = {np.degrees(theta_o):.0f} deg ({field})",
+        rscale,
+    )
     return ax
 
 
@@ -301,7 +363,9 @@ def _swatch_colors(sigma_a, *, wavelengths, model, eta, beta_n):
 def _draw_swatches(ax, rgb, col_values, row_values, *, col_label, row_label, title, annotate):
     display = encode_srgb(rgb)
     n_rows, n_cols = display.shape[:2]
-    ax.imshow(display, origin="lower", interpolation="nearest", extent=(-0.5, n_cols - 0.5, -0.5, n_rows - 0.5))
+    ax.imshow(
+        display, origin="lower", interpolation="nearest", extent=(-0.5, n_cols - 0.5, -0.5, n_rows - 0.5)
+    )
     ax.set_xticks(range(n_cols), [f"{v:g}" for v in col_values])
     ax.set_yticks(range(n_rows), [f"{v:g}" for v in row_values])
     ax.set_xlabel(col_label)
@@ -316,7 +380,15 @@ def _draw_swatches(ax, rgb, col_values, row_values, *, col_label, row_label, tit
         for j in range(n_rows):
             for i in range(n_cols):
                 code = "#" + "".join(f"{int(round(255 * x)):02x}" for x in display[j, i])
-                ax.text(i, j, code, ha="center", va="center", fontsize=6.5, color="black" if lum[j, i] > 0.18 else "white")
+                ax.text(
+                    i,
+                    j,
+                    code,
+                    ha="center",
+                    va="center",
+                    fontsize=6.5,
+                    color="black" if lum[j, i] > 0.18 else "white",
+                )
     return ax
 
 
@@ -342,12 +414,31 @@ def hair_color_chart(
     """
     eu = np.asarray(eumelanin, dtype=np.float64)
     pheo = np.asarray(pheomelanin, dtype=np.float64)
-    sigma = sigma_a_from_melanin(jnp.asarray(eu)[None, :], jnp.asarray(pheo)[:, None], wavelengths=wavelengths)
+    sigma = sigma_a_from_melanin(
+        jnp.asarray(eu)[None, :], jnp.asarray(pheo)[:, None], wavelengths=wavelengths
+    )
     rgb = _swatch_colors(sigma, wavelengths=wavelengths, model=model, eta=eta, beta_n=beta_n)
     ax = _new_axes(ax, polar=False)
-    kind = f"spectral ({len(np.ravel(wavelengths))} wavelengths)" if wavelengths is not None else "RGB (pbrt constants)"
-    what = "single fiber, uniform D65 light" if model == "fiber" else f"Chiang 2016 volume colour, beta_n = {beta_n:g}"
-    return _draw_swatches(ax, rgb, eu, pheo, col_label="eumelanin", row_label="pheomelanin", title=f"Melanin chart: {what}; {kind}", annotate=annotate)
+    kind = (
+        f"spectral ({len(np.ravel(wavelengths))} wavelengths)"
+        if wavelengths is not None
+        else "RGB (pbrt constants)"
+    )
+    what = (
+        "single fiber, uniform D65 light"
+        if model == "fiber"
+        else f"Chiang 2016 volume colour, beta_n = {beta_n:g}"
+    )
+    return _draw_swatches(
+        ax,
+        rgb,
+        eu,
+        pheo,
+        col_label="eumelanin",
+        row_label="pheomelanin",
+        title=f"Melanin chart: {what}; {kind}",
+        annotate=annotate,
+    )
 
 
 def blender_color_chart(
@@ -371,8 +462,21 @@ def blender_color_chart(
     sigma = sigma_a_from_blender(jnp.asarray(m)[None, :], jnp.asarray(r)[:, None], tint, radial_roughness)
     rgb = _swatch_colors(sigma, wavelengths=None, model=model, eta=eta, beta_n=radial_roughness)
     ax = _new_axes(ax, polar=False)
-    what = "single fiber, uniform D65 light" if model == "fiber" else f"Chiang 2016 volume colour, beta_n = {radial_roughness:g}"
-    return _draw_swatches(ax, rgb, m, r, col_label="Blender Melanin", row_label="Blender Melanin Redness", title=f"Blender principled hair chart: {what}", annotate=annotate)
+    what = (
+        "single fiber, uniform D65 light"
+        if model == "fiber"
+        else f"Chiang 2016 volume colour, beta_n = {radial_roughness:g}"
+    )
+    return _draw_swatches(
+        ax,
+        rgb,
+        m,
+        r,
+        col_label="Blender Melanin",
+        row_label="Blender Melanin Redness",
+        title=f"Blender principled hair chart: {what}",
+        annotate=annotate,
+    )
 
 
 def melanin_spectra(*, ax=None, wavelengths=None, rgb_wavelengths=(640.4, 546.9, 446.4)):
@@ -403,110 +507,3 @@ def melanin_spectra(*, ax=None, wavelengths=None, rgb_wavelengths=(640.4, 546.9,
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     return ax
-
-
-# --- Data and fit ----------------------------------------------------------------------------
-
-
-def _scans(data):
-    """Group samples into scans: azimuthal (equal theta_i, phi_i, theta_o) and plane (equal phi_o - phi_i)."""
-    ti, pi_ = np.asarray(data.theta_i), np.asarray(data.phi_i)
-    to, po = np.asarray(data.theta_o), np.asarray(data.phi_o)
-    key = np.round(np.stack([ti, pi_, to], -1), 9)
-    groups = {}
-    for k, row in enumerate(map(tuple, key)):
-        groups.setdefault(row, []).append(k)
-    azimuthal = [np.asarray(v) for v in groups.values() if len(v) >= 8]
-    used = np.zeros(ti.shape[0], bool)
-    for v in azimuthal:
-        used[v] = True
-    dphi = np.round(np.angle(np.exp(1j * (po - pi_))), 6)
-    plane = {}
-    for k in np.nonzero(~used)[0]:
-        plane.setdefault((round(ti[k], 9), dphi[k]), []).append(k)
-    plane = [np.asarray(v) for v in plane.values() if len(v) >= 4]
-    return azimuthal, plane
-
-
-def plot_fit(path, data, result, *, title=None, max_panels=6):
-    """Write a PNG of measured values (points) and the fitted model (lines), scan by scan:
-    the figure of ``hairjax fit --plot`` and ``hairjax demo``.
-
-    ``data``: :class:`hairjax.Measurements`; ``result``: its :class:`hairjax.FitResult`.
-    Drawn on a figure of its own (no pyplot state, no backend selected) and written
-    atomically (temporary file, then rename). Returns ``path``.
-    """
-    from matplotlib.figure import Figure
-
-    value = np.asarray(data.value)
-    model = np.asarray(result.model)
-    sigma = None if data.sigma is None else np.asarray(data.sigma)
-    azimuthal, plane = _scans(data)
-    colors = ["tab:red", "tab:green", "tab:blue"] if value.shape[1] == 3 else [None] * value.shape[1]
-    panels = [("az", s) for s in azimuthal[:max_panels // 2 + max_panels % 2]] + [("plane", s) for s in plane[:max_panels // 2]]
-    if not panels:
-        panels = [("all", np.arange(value.shape[0]))]
-    ncol = min(3, len(panels))
-    nrow = -(-len(panels) // ncol) + 1
-    fig = Figure(figsize=(4.2 * ncol, 3.2 * nrow))
-    axes = fig.subplots(nrow, ncol, squeeze=False)
-    for ax, (kind, idx) in zip(axes[:-1].ravel(), panels):
-        if kind == "az":
-            x = np.degrees(np.angle(np.exp(1j * (np.asarray(data.phi_o)[idx] - np.asarray(data.phi_i)[idx]))))
-            ax.set_xlabel("phi_o - phi_i (deg)")
-            ax.set_title(f"azimuthal: theta_i {math.degrees(float(data.theta_i[idx[0]])):.0f}, "
-                         f"theta_o {math.degrees(float(data.theta_o[idx[0]])):.0f} deg", fontsize=9)
-        elif kind == "plane":
-            x = np.degrees(np.asarray(data.theta_o)[idx])
-            ax.set_xlabel("theta_o (deg)")
-            dphi = math.degrees(float(np.angle(np.exp(1j * (data.phi_o[idx[0]] - data.phi_i[idx[0]])))))
-            ax.set_title(f"incidence plane: theta_i {math.degrees(float(data.theta_i[idx[0]])):.0f}, "
-                         f"phi_o - phi_i {dphi:.0f} deg", fontsize=9)
-        else:
-            x = np.arange(idx.size)
-            ax.set_xlabel("sample")
-        order = np.argsort(x)
-        for c in range(value.shape[1]):
-            ax.plot(x[order], model[idx][order, c], "-", color=colors[c], lw=1.2)
-            if sigma is not None:
-                ax.errorbar(x[order], value[idx][order, c], yerr=sigma[idx][order, c], fmt=".", ms=2.5,
-                            color=colors[c], elinewidth=0.5, alpha=0.7)
-            else:
-                ax.plot(x[order], value[idx][order, c], ".", ms=2.5, color=colors[c], alpha=0.7)
-        ax.set_ylabel("reading")
-    for ax in axes[:-1].ravel()[len(panels):]:
-        ax.axis("off")
-    # Bottom row: normalised residuals and their histogram.
-    res = np.asarray(result.residuals)
-    ax = axes[-1, 0]
-    for c in range(res.shape[1]):
-        ax.plot(res[:, c], ".", ms=1.5, color=colors[c], alpha=0.6)
-    ax.set_xlabel("sample")
-    ax.set_ylabel("(model - value) / sigma")
-    ax.set_title(f"chi2/dof = {result.chi2_per_dof:.3g}", fontsize=9)
-    if ncol > 1:
-        ax = axes[-1, 1]
-        r = res.ravel()
-        r = r[np.isfinite(r)]
-        lim = max(4.0, float(np.percentile(np.abs(r), 99.5)) if r.size else 4.0)
-        ax.hist(np.clip(r, -lim, lim), bins=60, range=(-lim, lim), density=True, color="0.6")
-        xx = np.linspace(-lim, lim, 200)
-        ax.plot(xx, np.exp(-0.5 * xx**2) / math.sqrt(2 * math.pi), "k-", lw=1)
-        ax.set_xlabel("normalised residual")
-        ax.set_title("residuals vs N(0, 1)", fontsize=9)
-    for ax in axes[-1, 2:]:
-        ax.axis("off")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=folder)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path

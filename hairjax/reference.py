@@ -439,8 +439,7 @@ def _prepare(wo, h, eta, sigma_a, alpha):
     wo = wo / norm[:, None]
     if np.any(np.hypot(wo[:, 1], wo[:, 2]) <= 1e-12):
         raise ValueError(
-            "wo must not be parallel to the fiber axis x "
-            "(need |theta_o| < pi/2, i.e. wo.y^2 + wo.z^2 > 0)"
+            "wo must not be parallel to the fiber axis x (need |theta_o| < pi/2, i.e. wo.y^2 + wo.z^2 > 0)"
         )
 
     h = _finite_array(h, "h")
@@ -463,9 +462,7 @@ def _prepare(wo, h, eta, sigma_a, alpha):
 
     sigma = _finite_array(sigma_a, "sigma_a")
     if sigma.ndim > 2:
-        raise ValueError(
-            f"sigma_a must be a scalar, shape (N,) or shape (N, C) (got {sigma.shape})"
-        )
+        raise ValueError(f"sigma_a must be a scalar, shape (N,) or shape (N, C) (got {sigma.shape})")
     if np.any(sigma < 0.0):
         raise ValueError("sigma_a must be >= 0")
 
@@ -473,9 +470,7 @@ def _prepare(wo, h, eta, sigma_a, alpha):
     try:
         n_shape = np.broadcast_shapes((lead[0],), *lead[1:], sigma.shape[:1] if sigma.ndim else ())
     except ValueError as exc:
-        raise ValueError(
-            "wo, h, eta, alpha and sigma_a have incompatible numbers of rays"
-        ) from exc
+        raise ValueError("wo, h, eta, alpha and sigma_a have incompatible numbers of rays") from exc
     N = n_shape[0] if n_shape else 1
     wo = np.broadcast_to(wo, (N, 3))
     h = np.broadcast_to(h, (N,)).astype(np.float64)
@@ -614,9 +609,7 @@ def _step(state, shape):
         np.where((valid & ~inward)[:, None], state.weight * F[:, None] * atten, 0.0),
     )
     point = np.concatenate([x[:, None], q], axis=1)
-    event = dict(
-        F=F, direction=t, point=point, throughput=out, tir=tir, valid=valid, L=L, lost=lost
-    )
+    event = dict(F=F, direction=t, point=point, throughput=out, tir=tir, valid=valid, L=L, lost=lost)
     new_state = _State(
         q=q,
         x=x,

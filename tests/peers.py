@@ -229,16 +229,15 @@ def _dirs(wi, wo):
 
 def _vec(mi, a):
     """(N, 3) float32 numpy -> mi.Vector3f of width N."""
-    return mi.Vector3f(np.ascontiguousarray(a[:, 0]),
-                       np.ascontiguousarray(a[:, 1]),
-                       np.ascontiguousarray(a[:, 2]))
+    return mi.Vector3f(
+        np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), np.ascontiguousarray(a[:, 2])
+    )
 
 
 def _si(mi, dr, wi):
     si = dr.zeros(mi.SurfaceInteraction3f, wi.shape[0])
     si.wi = _vec(mi, wi)
     return si
-
 
 
 class _Unavailable(Exception):
@@ -304,8 +303,12 @@ def _sample_here(variant, wi, u1, u2, params):
     mi, dr = _mitsuba_for(variant)
     bsdf = mi.load_dict(_bsdf_dict(**params))
     u2 = np.ascontiguousarray(u2)
-    bs, w = bsdf.sample(mi.BSDFContext(), _si(mi, dr, wi), mi.Float(u1),
-                        mi.Point2f(np.ascontiguousarray(u2[:, 0]), np.ascontiguousarray(u2[:, 1])))
+    bs, w = bsdf.sample(
+        mi.BSDFContext(),
+        _si(mi, dr, wi),
+        mi.Float(u1),
+        mi.Point2f(np.ascontiguousarray(u2[:, 0]), np.ascontiguousarray(u2[:, 1])),
+    )
     return {
         "wo": np.asarray(bs.wo, dtype=np.float64).reshape(3, -1).T.copy(),
         "pdf": np.asarray(bs.pdf, dtype=np.float64).reshape(-1),
@@ -394,8 +397,12 @@ def _informative(text):
 class _Child:
     def __init__(self):
         self.stderr = tempfile.TemporaryFile()
-        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--serve"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr)
+        self.proc = subprocess.Popen(
+            [sys.executable, os.path.abspath(__file__), "--serve"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self.stderr,
+        )
 
     def _read(self, n, deadline):
         buf = bytearray()
@@ -457,15 +464,17 @@ def _call(variant, name, *args):
         _child = None
         llvm = os.environ.get("DRJIT_LIBLLVM_PATH")
         where = f" (DRJIT_LIBLLVM_PATH={llvm})" if llvm else ""
-        _broken[variant] = (f"Mitsuba's {variant} peer process died in {name}{where}, {died}; "
-                            f"{INSTALL_HINT}")
+        _broken[variant] = f"Mitsuba's {variant} peer process died in {name}{where}, {died}; {INSTALL_HINT}"
         raise PeerUnavailable(_broken[variant]) from None
     if kind == "ok":
         return payload
     if kind == "unavailable":
         said = _informative(_child.stderr_since(pos))
-        _broken[variant] = f"Mitsuba {variant} unavailable ({payload}" + (
-            f"; Dr.Jit: {said}" if said != "no output" else "") + f"); {INSTALL_HINT}"
+        _broken[variant] = (
+            f"Mitsuba {variant} unavailable ({payload}"
+            + (f"; Dr.Jit: {said}" if said != "no output" else "")
+            + f"); {INSTALL_HINT}"
+        )
         raise PeerUnavailable(_broken[variant])
     raise PeerError(f"Mitsuba {variant} {name}: {payload}")
 
@@ -594,6 +603,7 @@ def _main():
     # kernel only, in this process: directions already on the Dr.Jit side
     with _variant("llvm_ad_rgb") as mi:
         import drjit as dr
+
         bsdf = mi.load_dict(_bsdf_dict(**kw))
         si = _si(mi, dr, wi.astype(np.float32))
         wo_v = _vec(mi, wo.astype(np.float32))
@@ -607,9 +617,11 @@ def _main():
             dr.eval(r)
             dr.sync_thread()
         t_kernel = (time.perf_counter() - t0) / reps
-    print(f"llvm_ad_rgb, N={n}, {os.cpu_count()} CPU cores: "
-          f"mitsuba_hair_eval {t_full / n * 1e9:.1f} ns/eval (incl. the transfer to and from the "
-          f"child process and load_dict); kernel only {t_kernel / n * 1e9:.1f} ns/eval")
+    print(
+        f"llvm_ad_rgb, N={n}, {os.cpu_count()} CPU cores: "
+        f"mitsuba_hair_eval {t_full / n * 1e9:.1f} ns/eval (incl. the transfer to and from the "
+        f"child process and load_dict); kernel only {t_kernel / n * 1e9:.1f} ns/eval"
+    )
 
 
 if __name__ == "__main__":

@@ -103,10 +103,21 @@ def test_reference_is_converged_at_low_roughness():
     wo, wi, _ = _cone_scan(0.2, 61)
     ref = hairjax.bcsdf_far(params, wo, wi, azimuthal="reference")
     sin_o, cos_o, sin_i, cos_i, phi = _angles(wo, wi)
-    m = _longitudinal.longitudinal_terms(params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=3,
-                                         longitudinal="exact")
-    an = _bcsdf.far_azimuthal_terms(params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, p_max=3,
-                                    detector="logistic", order=16, panels=1024)
+    m = _longitudinal.longitudinal_terms(
+        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=3, longitudinal="exact"
+    )
+    an = _bcsdf.far_azimuthal_terms(
+        params.eta,
+        params.sigma_a,
+        params.beta_n,
+        sin_o,
+        cos_o,
+        phi,
+        p_max=3,
+        detector="logistic",
+        order=16,
+        panels=1024,
+    )
     fine = _bcsdf.lobe_sum(m, an, True)
     assert float(jnp.max(jnp.abs(fine - ref)) / jnp.max(ref)) < 1e-4
 
@@ -141,7 +152,9 @@ def test_directions_are_read_by_angle_not_length(dtype, tol):
     np.testing.assert_allclose(s * s + c * c, 1.0, rtol=0, atol=4 * np.finfo(dtype).eps)
     np.testing.assert_allclose(s, s1, rtol=0, atol=4 * np.finfo(dtype).eps)
     np.testing.assert_allclose(c, c1, rtol=0, atol=4 * np.finfo(dtype).eps)
-    params = jax.tree.map(lambda x: jnp.asarray(x, dtype), hairjax.HairParams(1.55, [0.2, 0.4, 0.8], 0.3, 0.3, 0.035))
+    params = jax.tree.map(
+        lambda x: jnp.asarray(x, dtype), hairjax.HairParams(1.55, [0.2, 0.4, 0.8], 0.3, 0.3, 0.035)
+    )
     a = np.asarray(hairjax.bcsdf(params, *unit), np.float64)
     b = np.asarray(hairjax.bcsdf(params, *scaled), np.float64)
     # relative, with a floor well below the typical bracket value (~0.1)
@@ -200,14 +213,25 @@ def test_exact_mp_normalised_and_stable_for_tiny_variance():
     for v in (1e-4, 1e-3, 0.05, 1.0, 10.0):
         for theta_o in (0.0, 0.7, -1.4):
             m = mp(v, np.sin(theta_i), np.cos(theta_i), np.sin(theta_o), np.cos(theta_o))
-            np.testing.assert_allclose(float(jnp.sum(m * np.cos(theta_i) * w * 0.5 * np.pi)), 1.0, rtol=2e-3 if v < 1e-3 else 1e-8)
-            m32 = mp(jnp.float32(v), jnp.asarray(np.sin(theta_i), jnp.float32), jnp.asarray(np.cos(theta_i), jnp.float32),
-                     jnp.float32(np.sin(theta_o)), jnp.float32(np.cos(theta_o)))
+            np.testing.assert_allclose(
+                float(jnp.sum(m * np.cos(theta_i) * w * 0.5 * np.pi)), 1.0, rtol=2e-3 if v < 1e-3 else 1e-8
+            )
+            m32 = mp(
+                jnp.float32(v),
+                jnp.asarray(np.sin(theta_i), jnp.float32),
+                jnp.asarray(np.cos(theta_i), jnp.float32),
+                jnp.float32(np.sin(theta_o)),
+                jnp.float32(np.cos(theta_o)),
+            )
             assert m32.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(m32)))
-            np.testing.assert_allclose(np.asarray(m32), np.asarray(m), rtol=2e-3, atol=1e-6 * float(jnp.max(m)))
+            np.testing.assert_allclose(
+                np.asarray(m32), np.asarray(m), rtol=2e-3, atol=1e-6 * float(jnp.max(m))
+            )
 
 
-@pytest.mark.parametrize("dtype, value_tol, slope_tol", [(jnp.float32, 1e-6, 1e-5), (jnp.float64, 1e-14, 1e-14)])
+@pytest.mark.parametrize(
+    "dtype, value_tol, slope_tol", [(jnp.float32, 1e-6, 1e-5), (jnp.float64, 1e-14, 1e-14)]
+)
 def test_log_i0e_matches_scipy(dtype, value_tol, slope_tol):
     """log i0e and its slope I1/I0 - 1 against scipy.special (Cephes, float64) for x in [0, 1e6].
 
@@ -237,8 +261,12 @@ def test_exact_mp_custom_derivative_matches_autodiff_of_the_formula():
     def plain(v, ti, to):
         si, ci, so, co = jnp.sin(ti), jnp.cos(ti), jnp.sin(to), jnp.cos(to)
         inv_v = 1.0 / v
-        return (-jnp.log(v) - jnp.log1p(-jnp.exp(-2.0 * inv_v)) - one_minus_cos_sum(si, ci, so, co) * inv_v
-                + jnp.log(i0e(ci * co * inv_v)))
+        return (
+            -jnp.log(v)
+            - jnp.log1p(-jnp.exp(-2.0 * inv_v))
+            - one_minus_cos_sum(si, ci, so, co) * inv_v
+            + jnp.log(i0e(ci * co * inv_v))
+        )
 
     def ours(v, ti, to):
         return log_mp_exact(v, jnp.sin(ti), jnp.cos(ti), jnp.sin(to), jnp.cos(to))
@@ -292,14 +320,26 @@ def test_finite_values_and_gradients_on_edges(dtype):
     grads = [jax.jit(jax.grad(lambda p, h, fn=fn: jnp.sum(fn(p, h)))) for fn in (near, far)]
     for h in (-1.0, 1.0, 0.0):
         for beta_m, beta_n, sigma, eta in itertools.product(EDGE_BETA, EDGE_BETA, (0.0, 5.0), (1.0, 1.55)):
-            base = hairjax.HairParams(jnp.asarray(eta, dt), jnp.asarray([sigma], dt), jnp.asarray(beta_m, dt),
-                                      jnp.asarray(beta_n, dt), jnp.asarray(0.05, dt))
+            base = hairjax.HairParams(
+                jnp.asarray(eta, dt),
+                jnp.asarray([sigma], dt),
+                jnp.asarray(beta_m, dt),
+                jnp.asarray(beta_n, dt),
+                jnp.asarray(0.05, dt),
+            )
             for fn, grad in zip((near, far), grads):
                 val = fn(base, jnp.asarray(h, dt))
                 assert val.dtype == dt and np.all(np.isfinite(np.asarray(val)))
                 g = grad(base, jnp.asarray(h, dt))
                 for name in FIELDS:
-                    assert np.all(np.isfinite(np.asarray(getattr(g, name)))), (name, h, beta_m, beta_n, sigma, eta)
+                    assert np.all(np.isfinite(np.asarray(getattr(g, name)))), (
+                        name,
+                        h,
+                        beta_m,
+                        beta_n,
+                        sigma,
+                        eta,
+                    )
 
 
 def test_gradient_wrt_directions_finite_along_axis():
@@ -340,7 +380,13 @@ def test_direction_rule_reads_the_decoded_length(dtype):
     params = jax.tree.map(lambda x: jnp.asarray(x, dtype), hairjax.HairParams())
     for scale in (1.0 - 0.9e-3, 1.0 + 0.9e-3):
         assert np.all(np.isfinite(np.asarray(hairjax.bcsdf(params, wo * scale, wi, 0.0))))
-    bad = [wo * (1.0 - 1.1e-3), wo * (1.0 + 1.1e-3), 0.0 * wo, np.array([np.nan, 0.0, 1.0], dtype), np.array([0.0, np.inf, 0.0], dtype)]
+    bad = [
+        wo * (1.0 - 1.1e-3),
+        wo * (1.0 + 1.1e-3),
+        0.0 * wo,
+        np.array([np.nan, 0.0, 1.0], dtype),
+        np.array([0.0, np.inf, 0.0], dtype),
+    ]
     for w in bad:
         with pytest.raises(Exception, match="wo must be a finite unit vector"):
             hairjax.bcsdf(params, w, wi, 0.0)
@@ -382,11 +428,22 @@ def test_marschner_values_and_gradients_finite(azimuthal, dtype):
     in docs/stability.md: d/d eta at eta = 1 exactly in float32, where TT is a Dirac delta."""
     dt = jnp.dtype(dtype)
     wo = jnp.asarray(_direction(np.array([0.0, 1.2, np.pi / 2]), 0.0), dt)
-    wi = jnp.asarray(_direction(np.array([0.0, -1.2, np.pi / 2])[:, None], np.array([0.0, 1.0, np.pi, -2.0])[None]).reshape(-1, 3), dt)
+    wi = jnp.asarray(
+        _direction(
+            np.array([0.0, -1.2, np.pi / 2])[:, None], np.array([0.0, 1.0, np.pi, -2.0])[None]
+        ).reshape(-1, 3),
+        dt,
+    )
     wo, wi = jnp.repeat(wo, wi.shape[0], 0), jnp.tile(wi, (3, 1))
     f = jax.jit(lambda p: jnp.sum(hairjax.bcsdf_far(p, wo, wi, azimuthal=azimuthal)))
     for eta in (1.0, 1.001, 1.55, 2.5):
-        params = hairjax.HairParams(jnp.asarray(eta, dt), jnp.asarray([0.5], dt), jnp.asarray(0.3, dt), jnp.asarray(0.3, dt), jnp.asarray(0.05, dt))
+        params = hairjax.HairParams(
+            jnp.asarray(eta, dt),
+            jnp.asarray([0.5], dt),
+            jnp.asarray(0.3, dt),
+            jnp.asarray(0.3, dt),
+            jnp.asarray(0.05, dt),
+        )
         assert np.isfinite(float(f(params)))
         if eta == 1.0 and dtype == "float32":
             continue
@@ -418,23 +475,31 @@ def test_closed_gradient_equals_autodiff(p_max, residual):
     weight = jnp.asarray(np.random.default_rng(8).uniform(-1, 2, (300, 3)))
 
     def loss(params, gradient):
-        return jnp.sum(weight * hairjax.bcsdf(params, wo, wi, h, p_max=p_max, residual=residual, gradient=gradient))
+        return jnp.sum(
+            weight * hairjax.bcsdf(params, wo, wi, h, p_max=p_max, residual=residual, gradient=gradient)
+        )
 
     ref = jax.jit(jax.value_and_grad(functools.partial(loss, gradient="autodiff")))
     closed = jax.jit(jax.value_and_grad(functools.partial(loss, gradient="closed")))
-    fused = jax.jit(lambda p: hairjax.bcsdf_value_and_grad(p, wo, wi, h, weight, p_max=p_max, residual=residual))
+    fused = jax.jit(
+        lambda p: hairjax.bcsdf_value_and_grad(p, wo, wi, h, weight, p_max=p_max, residual=residual)
+    )
     plain = jax.jit(lambda p: hairjax.bcsdf(p, wo, wi, h, p_max=p_max, residual=residual))
     for params in CLOSED_PARAMS:
         value_ref, grad_ref = ref(params)
         value, grad = closed(params)
         s, grad_fused = fused(params)
-        np.testing.assert_allclose(np.asarray(s), np.asarray(plain(params)), rtol=1e-13)  # other summation order; exp(log M) at log M ~ -60
+        np.testing.assert_allclose(
+            np.asarray(s), np.asarray(plain(params)), rtol=1e-13
+        )  # other summation order; exp(log M) at log M ~ -60
         np.testing.assert_allclose(float(value), float(value_ref), rtol=1e-13)
         for name in FIELDS:
             want = np.asarray(getattr(grad_ref, name))
             scale = np.max(np.abs(want))
             for got in (grad, grad_fused):
-                np.testing.assert_allclose(np.asarray(getattr(got, name)), want, rtol=1e-11, atol=1e-13 * scale, err_msg=name)
+                np.testing.assert_allclose(
+                    np.asarray(getattr(got, name)), want, rtol=1e-11, atol=1e-13 * scale, err_msg=name
+                )
 
 
 def test_closed_gradient_batched_parameters_and_directions():
@@ -442,8 +507,13 @@ def test_closed_gradient_batched_parameters_and_directions():
     gradients, and derivatives w.r.t. wo, wi and h under gradient="closed" equal autodiff's."""
     wo, wi, h = _random_pairs(64, 3)
     rng = np.random.default_rng(4)
-    params = hairjax.HairParams(jnp.asarray(rng.uniform(1.2, 2.0, 64)), jnp.asarray(rng.uniform(0, 3, (64, 3))),
-                                jnp.asarray(rng.uniform(0.05, 0.9, 64)), 0.4, jnp.asarray(rng.uniform(-0.1, 0.1, 64)))
+    params = hairjax.HairParams(
+        jnp.asarray(rng.uniform(1.2, 2.0, 64)),
+        jnp.asarray(rng.uniform(0, 3, (64, 3))),
+        jnp.asarray(rng.uniform(0.05, 0.9, 64)),
+        0.4,
+        jnp.asarray(rng.uniform(-0.1, 0.1, 64)),
+    )
 
     def loss(p, wo, wi, h, gradient):
         return jnp.sum(jnp.sin(hairjax.bcsdf(p, wo, wi, h, gradient=gradient)))
@@ -453,11 +523,15 @@ def test_closed_gradient_batched_parameters_and_directions():
     got = jax.jit(jax.grad(functools.partial(loss, gradient="closed"), argnums=(0, 1, 2, 3)))(*args)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
         assert a.shape == b.shape
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
+        np.testing.assert_allclose(
+            np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b)))
+        )
     s, g = hairjax.bcsdf_value_and_grad(params, wo, wi, h)
     g_ref = jax.grad(lambda p: jnp.sum(hairjax.bcsdf(p, wo, wi, h)))(params)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
+        np.testing.assert_allclose(
+            np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b)))
+        )
 
 
 def test_closed_gradient_broadcast_spectral_parameters():
@@ -467,8 +541,13 @@ def test_closed_gradient_broadcast_spectral_parameters():
     autodiff of the plain kernel (gradient="autodiff"), shapes included."""
     rng = np.random.default_rng(11)
     wo, wi, h = (x.reshape((2, 3) + x.shape[1:]) for x in _random_pairs(6, 12))
-    params = hairjax.HairParams(jnp.asarray(rng.uniform(1.3, 1.9, (2, 1))), jnp.asarray(rng.uniform(0.0, 4.0, (2, 1, 5))),
-                                0.35, jnp.asarray(rng.uniform(0.2, 0.6, 3)), -0.04)
+    params = hairjax.HairParams(
+        jnp.asarray(rng.uniform(1.3, 1.9, (2, 1))),
+        jnp.asarray(rng.uniform(0.0, 4.0, (2, 1, 5))),
+        0.35,
+        jnp.asarray(rng.uniform(0.2, 0.6, 3)),
+        -0.04,
+    )
     cotangent = jnp.asarray(rng.normal(size=(2, 3, 5)))
 
     def loss(p, gradient):
@@ -481,7 +560,9 @@ def test_closed_gradient_broadcast_spectral_parameters():
     for grads in (got, fused):
         for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref)):
             assert a.shape == b.shape and a.dtype == b.dtype
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b))))
+            np.testing.assert_allclose(
+                np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-13 * np.max(np.abs(np.asarray(b)))
+            )
 
 
 def test_closed_gradient_matches_finite_differences():
@@ -510,12 +591,24 @@ def test_closed_gradient_finite_on_edges(dtype):
     fused = jax.jit(lambda p, h: hairjax.bcsdf_value_and_grad(p, wo, wi, h)[1])
     for h in (-1.0, 1.0, 0.0):
         for beta_m, beta_n, sigma, eta in itertools.product(EDGE_BETA, EDGE_BETA, (0.0, 5.0), (1.0, 1.55)):
-            base = hairjax.HairParams(jnp.asarray(eta, dt), jnp.asarray([sigma], dt), jnp.asarray(beta_m, dt),
-                                      jnp.asarray(beta_n, dt), jnp.asarray(0.05, dt))
+            base = hairjax.HairParams(
+                jnp.asarray(eta, dt),
+                jnp.asarray([sigma], dt),
+                jnp.asarray(beta_m, dt),
+                jnp.asarray(beta_n, dt),
+                jnp.asarray(0.05, dt),
+            )
             for g in (closed(base, jnp.asarray(h, dt)), fused(base, jnp.asarray(h, dt))):
                 for name in FIELDS:
                     assert getattr(g, name).dtype == dt, name
-                    assert np.all(np.isfinite(np.asarray(getattr(g, name)))), (name, h, beta_m, beta_n, sigma, eta)
+                    assert np.all(np.isfinite(np.asarray(getattr(g, name)))), (
+                        name,
+                        h,
+                        beta_m,
+                        beta_n,
+                        sigma,
+                        eta,
+                    )
 
 
 def test_closed_gradient_bad_options():

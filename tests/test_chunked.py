@@ -34,10 +34,15 @@ def test_chunked_values_equal_one_call_including_a_short_last_chunk():
         # Different shapes may round differently (vector body vs scalar remainder loop): 1e-10.
         np.testing.assert_allclose(out, direct, rtol=1e-10, atol=0)
     far = functools.partial(hairjax.bcsdf_far, order=16)
-    np.testing.assert_allclose(hairjax.chunked(far, chunk=300)(PARAMS, wo, wi), far(PARAMS, wo, wi), rtol=1e-10)
+    np.testing.assert_allclose(
+        hairjax.chunked(far, chunk=300)(PARAMS, wo, wi), far(PARAMS, wo, wi), rtol=1e-10
+    )
     # a scalar h goes to every chunk
-    np.testing.assert_allclose(hairjax.chunked(hairjax.bcsdf, chunk=300)(PARAMS, wo, wi, 0.4),
-                               hairjax.bcsdf(PARAMS, wo, wi, 0.4), rtol=1e-10)
+    np.testing.assert_allclose(
+        hairjax.chunked(hairjax.bcsdf, chunk=300)(PARAMS, wo, wi, 0.4),
+        hairjax.bcsdf(PARAMS, wo, wi, 0.4),
+        rtol=1e-10,
+    )
 
 
 def test_chunked_sub_blocks_give_the_same_values_and_errors():
@@ -49,8 +54,11 @@ def test_chunked_sub_blocks_give_the_same_values_and_errors():
     for blocks in (3, 4):  # 3 chunks of 300 (blocks of 75 or 100) and one of 100
         out = hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=blocks)(PARAMS, wo, wi, h)
         np.testing.assert_allclose(out, direct, rtol=1e-10, atol=0)
-    np.testing.assert_allclose(hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=4)(PARAMS, wo, wi, 0.4),
-                               hairjax.bcsdf(PARAMS, wo, wi, 0.4), rtol=1e-10)
+    np.testing.assert_allclose(
+        hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=4)(PARAMS, wo, wi, 0.4),
+        hairjax.bcsdf(PARAMS, wo, wi, 0.4),
+        rtol=1e-10,
+    )
     with pytest.raises(Exception, match="h must be finite and in"):
         hairjax.chunked(hairjax.bcsdf, chunk=300, blocks=4)(PARAMS, wo, wi, h.at[550].set(2.0))
     for bad in (0, True, 2.0):
@@ -84,7 +92,9 @@ def test_chunked_value_and_grad_sub_blocks_give_the_same_values_and_errors():
 
     value_ref, grad_ref = jax.value_and_grad(loss)(PARAMS, wo, wi, h, target)
     for blocks in (2, 3):  # chunks of 256, 256 and 188 samples, each in 2 or 3 blocks
-        value, grad = hairjax.chunked_value_and_grad(loss, PARAMS, wo, wi, h, target, chunk=256, blocks=blocks)
+        value, grad = hairjax.chunked_value_and_grad(
+            loss, PARAMS, wo, wi, h, target, chunk=256, blocks=blocks
+        )
         np.testing.assert_allclose(value, value_ref, rtol=1e-12)
         for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(grad_ref)):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
@@ -118,16 +128,23 @@ def test_compiler_options_are_per_kernel_and_leave_values_alone(monkeypatch):
     from hairjax import _compile
 
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    wide_ynn = {"xla_cpu_prefer_vector_width": 512, "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+    wide_ynn = {
+        "xla_cpu_prefer_vector_width": 512,
+        "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT",
+    }
     assert hairjax.compiler_options("cpu") == wide_ynn
     assert hairjax.compiler_options("gpu") == {}
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
     # the user's own XLA_FLAGS choice is kept
-    assert hairjax.compiler_options("cpu") == {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+    assert hairjax.compiler_options("cpu") == {
+        "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+    }
     monkeypatch.delenv("XLA_FLAGS")
     # an option this jaxlib does not know is left out rather than failing every compile
     with monkeypatch.context() as m:
-        m.setattr(_compile, "_CPU_OPTIONS", {**_compile._CPU_OPTIONS, "xla_cpu_no_such_option_for_hairjax": 1})
+        m.setattr(
+            _compile, "_CPU_OPTIONS", {**_compile._CPU_OPTIONS, "xla_cpu_no_such_option_for_hairjax": 1}
+        )
         assert hairjax.compiler_options("cpu") == wide_ynn
     wo, wi, h = _pairs(3000, seed=2)
     loss = lambda q, a, b, c: hairjax.bcsdf(q, a, b, c).sum()  # noqa: E731
@@ -146,8 +163,9 @@ def test_compiler_options_are_per_kernel_and_leave_values_alone(monkeypatch):
     with pytest.raises(TypeError, match="compiler_options must be a dict"):
         hairjax.chunked(hairjax.bcsdf, compiler_options="wide")(PARAMS, wo, wi, h)
     with pytest.raises(TypeError, match="compiler_options must be a dict"):
-        hairjax.chunked_value_and_grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum(), PARAMS, wo, wi, h,
-                                       compiler_options=512)
+        hairjax.chunked_value_and_grad(
+            lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum(), PARAMS, wo, wi, h, compiler_options=512
+        )
 
 
 def _bad_h_at(h, k):
@@ -171,9 +189,11 @@ def test_chunked_checks_are_deferred_out_of_the_program_and_still_raise():
     closed = lambda p, a, b, c: jnp.sum(hairjax.bcsdf(p, a, b, c, gradient="closed"))  # noqa: E731
     bad_wo = wo.at[9].set(wo[9] * 1.01)  # in the last, short chunk
     bad_params = eqx.tree_at(lambda p: p.beta_m, PARAMS, 0.0)  # as a traced value could be
-    for args, match in (((PARAMS, wo, wi, _bad_h_at(h, 6)), "h must be finite and in"),
-                        ((PARAMS, bad_wo, wi, h), "wo must be a finite unit vector"),
-                        ((bad_params, wo, wi, h), r"params\.beta_m")):
+    for args, match in (
+        ((PARAMS, wo, wi, _bad_h_at(h, 6)), "h must be finite and in"),
+        ((PARAMS, bad_wo, wi, h), "wo must be a finite unit vector"),
+        ((bad_params, wo, wi, h), r"params\.beta_m"),
+    ):
         with pytest.raises(Exception, match=match):
             forward(*args)
         for f in (loss, closed):
@@ -198,11 +218,15 @@ def test_checks_under_inner_transformations_stay_in_the_program():
     def vmapped(p, wo, wi, h):
         return jax.vmap(hairjax.bcsdf, in_axes=(None, 0, 0, 0))(p, wo[:, None], wi[:, None], h[:, None])[:, 0]
 
-    np.testing.assert_allclose(hairjax.chunked(vmapped, chunk=4)(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10)
+    np.testing.assert_allclose(
+        hairjax.chunked(vmapped, chunk=4)(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10
+    )
     with pytest.raises(Exception, match="h must be finite and in"):
         hairjax.chunked(vmapped, chunk=4)(PARAMS, wo, wi, _bad_h_at(h, 5))
     inner = jax.jit(hairjax.bcsdf)
-    np.testing.assert_allclose(hairjax.chunked(inner, chunk=5)(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10)
+    np.testing.assert_allclose(
+        hairjax.chunked(inner, chunk=5)(PARAMS, wo, wi, h), hairjax.bcsdf(PARAMS, wo, wi, h), rtol=1e-10
+    )
     with pytest.raises(Exception, match="h must be finite and in"):
         inner(PARAMS, wo[:5], wi[:5], _bad_h_at(h[:5], 2))
 
@@ -221,7 +245,9 @@ def test_deferred_collects_both_kinds_of_check_and_raise_failed_reruns_the_first
     assert not bool(g(1.5, 0.5)[1])
     assert bool(g(0.5, 0.5)[1]) and bool(g(1.5, 1.5)[1])
     calls = []
-    assert _validate.raise_failed([jnp.asarray(False), jnp.asarray(False)], calls.append) is None and not calls
+    assert (
+        _validate.raise_failed([jnp.asarray(False), jnp.asarray(False)], calls.append) is None and not calls
+    )
     with pytest.raises(Exception, match="eta must be"):
         _validate.raise_failed([jnp.asarray(False), jnp.asarray(True)], lambda k: f(0.5, 0.5))
     with pytest.raises(RuntimeError, match="internal error: call 1"):

@@ -27,7 +27,9 @@ def _same_cache(monkeypatch):
 
 
 def _simulate(path, *extra):
-    rc = cli.main(["--quiet", "simulate", "--out", str(path), "--scale", "2", "--seed", "3", *GEOMETRY_FLAGS, *extra])
+    rc = cli.main(
+        ["--quiet", "simulate", "--out", str(path), "--scale", "2", "--seed", "3", *GEOMETRY_FLAGS, *extra]
+    )
     assert rc == 0
     return path
 
@@ -56,7 +58,11 @@ def test_simulate_fit_export_round_trip(tmp_path, capsys):
     assert set(r["params"]) >= {"eta", "sigma_a", "beta_m", "beta_n", "alpha_deg", "scale"}
     assert abs(r["params"]["eta"] / 1.55 - 1) < 0.005 and abs(r["params"]["scale"] / 2 - 1) < 0.01
     assert fig.stat().st_size > 10_000
-    for to, marker in (("pbrt", 'Material "hair"'), ("mitsuba", '"ext_ior": 1.0'), ("blender", "ShaderNodeBsdfHairPrincipled")):
+    for to, marker in (
+        ("pbrt", 'Material "hair"'),
+        ("mitsuba", '"ext_ior": 1.0'),
+        ("blender", "ShaderNodeBsdfHairPrincipled"),
+    ):
         assert cli.main(["--quiet", "export", str(res), "--to", to]) == 0
         assert marker in capsys.readouterr().out
     pbrt = tmp_path / "hair.pbrt"
@@ -68,8 +74,21 @@ def test_fit_with_init_and_free(tmp_path):
     """--init key=value pairs and --free: fixed parameters keep the given value, null stderr."""
     csv = _simulate(tmp_path / "d.csv")
     res = tmp_path / "r.json"
-    rc = cli.main(["--quiet", "fit", str(csv), "--out", str(res), "--free", "eta,sigma_a,beta_m,beta_n",
-                   "--init", "eta=1.5,sigma_a=0.5 0.9 1.8,alpha_deg=2.5,scale=2", "--starts", "1"])
+    rc = cli.main(
+        [
+            "--quiet",
+            "fit",
+            str(csv),
+            "--out",
+            str(res),
+            "--free",
+            "eta,sigma_a,beta_m,beta_n",
+            "--init",
+            "eta=1.5,sigma_a=0.5 0.9 1.8,alpha_deg=2.5,scale=2",
+            "--starts",
+            "1",
+        ]
+    )
     assert rc == 0
     r = json.loads(res.read_text())
     assert r["params"]["alpha_deg"] == pytest.approx(2.5) and r["stderr"]["alpha_deg"] is None
@@ -106,8 +125,13 @@ def test_bad_file_in_a_fresh_process_has_no_traceback(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("theta_i,phi_i,theta_o,valu_r\n1,2,3,4\n")
     res = tmp_path / "r.json"
-    out = subprocess.run([sys.executable, "-m", "hairjax.cli", "fit", str(bad), "--out", str(res)],
-                         capture_output=True, text=True, timeout=300, env=dict(os.environ, HAIRJAX_CACHE="off"))
+    out = subprocess.run(
+        [sys.executable, "-m", "hairjax.cli", "fit", str(bad), "--out", str(res)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, HAIRJAX_CACHE="off"),
+    )
     assert out.returncode == 2
     assert "required column 'phi_o' is missing" in out.stderr and "'valu_r' is not one of" in out.stderr
     assert "Traceback" not in out.stderr

@@ -92,7 +92,9 @@ def _pipeline_rgb_per_unit_concentration(wl):
     k = _color.MELANIN_SCALE_MM
     eu = hairjax.sigma_a_from_melanin(1.0, 0.0, wavelengths=wl) / k
     pheo = hairjax.sigma_a_from_melanin(0.0, 1.0, wavelengths=wl) / k
-    return np.stack([np.asarray(hairjax.spectrum_to_rgb(eu, wl)), np.asarray(hairjax.spectrum_to_rgb(pheo, wl))])
+    return np.stack(
+        [np.asarray(hairjax.spectrum_to_rgb(eu, wl)), np.asarray(hairjax.spectrum_to_rgb(pheo, wl))]
+    )
 
 
 def test_melanin_scale_is_the_fit_to_pbrt():
@@ -164,7 +166,13 @@ def _colour_science_rgb(values, wl):
 
 @pytest.mark.parametrize(
     "wl",
-    [WL31, np.arange(360.0, 781.0, 5.0), np.arange(380.0, 781.0, 1.0), np.arange(400.0, 701.0, 20.0), np.arange(420.0, 681.0, 7.5)],
+    [
+        WL31,
+        np.arange(360.0, 781.0, 5.0),
+        np.arange(380.0, 781.0, 1.0),
+        np.arange(400.0, 701.0, 20.0),
+        np.arange(420.0, 681.0, 7.5),
+    ],
     ids=["400-700/10", "360-780/5", "380-780/1", "400-700/20", "420-680/7.5"],
 )
 def test_spectrum_to_rgb_matches_colour_science(wl):
@@ -195,7 +203,9 @@ def test_spectrum_to_rgb_white_linearity_dtype_jit(dtype):
     assert w.shape == (31, 3) and not w.flags.writeable
     fn = jax.jit(lambda v: hairjax.spectrum_to_rgb(v, WL31))
     v = jnp.linspace(0.1, 0.9, 31).astype(dtype)
-    np.testing.assert_allclose(np.asarray(fn(v)), np.asarray(v, np.float64) @ w, rtol=rtol_for(dtype, 1e-13, 1e-5))
+    np.testing.assert_allclose(
+        np.asarray(fn(v)), np.asarray(v, np.float64) @ w, rtol=rtol_for(dtype, 1e-13, 1e-5)
+    )
     jac = jax.jacobian(fn)(v)
     np.testing.assert_allclose(np.asarray(jac), w.T, rtol=rtol_for(dtype, 1e-13, 1e-6), atol=1e-7)
     # The correction that makes white exactly (1, 1, 1) is small: colour-science's D65 on a
@@ -240,7 +250,9 @@ def test_chiang_round_trip(dtype):
     c = jnp.asarray(np.linspace(0.02, 1.0, 12).reshape(4, 3), dtype)
     b = jnp.asarray([0.1, 0.3, 0.6, 1.0], dtype)
     sigma = hairjax.sigma_a_from_color(c, b)
-    np.testing.assert_allclose(np.asarray(hairjax.color_from_sigma_a(sigma, b)), np.asarray(c), rtol=rtol_for(dtype, 1e-13, 1e-5))
+    np.testing.assert_allclose(
+        np.asarray(hairjax.color_from_sigma_a(sigma, b)), np.asarray(c), rtol=rtol_for(dtype, 1e-13, 1e-5)
+    )
     s = jnp.asarray(np.linspace(0.0, 5.0, 12).reshape(4, 3), dtype)
     np.testing.assert_allclose(
         np.asarray(hairjax.sigma_a_from_color(hairjax.color_from_sigma_a(s, b), b)),
@@ -256,7 +268,9 @@ def test_chiang_gradients_finite_at_white(dtype):
     grad_c = jax.jit(jax.grad(lambda x: hairjax.sigma_a_from_color(jnp.stack([x, 0.5 * x]), 0.3)[0]))
     assert grad_c(jnp.asarray(1.0, dtype)) == 0.0
     assert np.isfinite(grad_c(jnp.asarray(below, dtype)))
-    gb = jax.grad(lambda b: hairjax.sigma_a_from_color(jnp.asarray([0.4, 1.0], dtype), b).sum())(jnp.asarray(0.3, dtype))
+    gb = jax.grad(lambda b: hairjax.sigma_a_from_color(jnp.asarray([0.4, 1.0], dtype), b).sum())(
+        jnp.asarray(0.3, dtype)
+    )
     assert np.isfinite(gb)
     if dtype == "float64":
         check_grads(jax.jit(hairjax.sigma_a_from_color), (jnp.array([0.3, 0.7]), jnp.array(0.4)), order=1)
@@ -310,7 +324,11 @@ def test_blender_principled_hair_formulas(dtype):
     )
     assert hairjax.sigma_a_from_blender(d(0.5), d(0.3)).dtype == jnp.dtype(dtype)
     if dtype == "float64":
-        check_grads(jax.jit(lambda m, r: hairjax.sigma_a_from_blender(m, r)), (jnp.array(0.6), jnp.array(0.3)), order=1)
+        check_grads(
+            jax.jit(lambda m, r: hairjax.sigma_a_from_blender(m, r)),
+            (jnp.array(0.6), jnp.array(0.3)),
+            order=1,
+        )
 
 
 def test_blender_validation_names_the_argument():
@@ -340,7 +358,9 @@ def test_dye_adds_chiang_absorption():
     np.testing.assert_allclose(np.asarray(dye), expected, rtol=1e-13)
     dyed = base + dye
     params = lambda s: hairjax.HairParams(sigma_a=s)  # noqa: E731
-    assert np.all(np.asarray(hairjax.fiber_albedo(params(dyed))) < np.asarray(hairjax.fiber_albedo(params(base))))
+    assert np.all(
+        np.asarray(hairjax.fiber_albedo(params(dyed))) < np.asarray(hairjax.fiber_albedo(params(base)))
+    )
 
 
 # --- Spectral evaluation of the scattering functions ------------------------------------------------
@@ -367,7 +387,9 @@ def test_bcsdf_far_with_31_wavelengths_matches_a_loop(dtype):
     np.testing.assert_allclose(np.asarray(all_far), loop_far, rtol=rtol, atol=1e-12)
     if dtype == "float64":  # the near field shares the kernel; one dtype suffices
         all_near = _near(make(sigma), wo, wi, h)
-        loop_near = np.stack([np.asarray(_near(make(sigma[j : j + 1]), wo, wi, h))[:, 0] for j in range(31)], axis=-1)
+        loop_near = np.stack(
+            [np.asarray(_near(make(sigma[j : j + 1]), wo, wi, h))[:, 0] for j in range(31)], axis=-1
+        )
         np.testing.assert_allclose(np.asarray(all_near), loop_near, rtol=rtol, atol=1e-12)
 
 
@@ -380,7 +402,9 @@ def test_fiber_albedo_white_furnace_and_floor(dtype):
     d = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     p = hairjax.HairParams(eta=d([1.0, 1.33, 1.55, 2.0]), sigma_a=d(np.zeros((4, 3))))
     for theta in (None, 0.0, 0.7, 1.5):
-        np.testing.assert_allclose(np.asarray(hairjax.fiber_albedo(p, theta=theta)), 1.0, rtol=rtol_for(dtype, 1e-14, 1e-6))
+        np.testing.assert_allclose(
+            np.asarray(hairjax.fiber_albedo(p, theta=theta)), 1.0, rtol=rtol_for(dtype, 1e-14, 1e-6)
+        )
     sig = d(np.array([0.0, 0.1, 0.5, 2.0, 10.0, 60.0]))
     rho = np.asarray(hairjax.fiber_albedo(hairjax.HairParams(sigma_a=sig)))
     assert np.all(np.diff(rho[:5]) < 0)  # strictly, until float32 reaches the floor
@@ -421,7 +445,9 @@ def test_fiber_color_rgb_and_spectral():
     np.testing.assert_array_equal(np.asarray(hairjax.fiber_color(rgb)), np.asarray(hairjax.fiber_albedo(rgb)))
     spec = hairjax.HairParams(sigma_a=hairjax.sigma_a_from_melanin(1.3, 0.0, wavelengths=WL31))
     got = hairjax.fiber_color(spec, wavelengths=WL31)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(hairjax.spectrum_to_rgb(hairjax.fiber_albedo(spec), WL31)), rtol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(got), np.asarray(hairjax.spectrum_to_rgb(hairjax.fiber_albedo(spec), WL31)), rtol=1e-14
+    )
     # Brown: red above green above blue, in both.
     assert np.all(np.diff(np.asarray(got)) < 0) and np.all(np.diff(np.asarray(hairjax.fiber_color(rgb))) < 0)
     with pytest.raises(ValueError, match="pass its wavelengths"):

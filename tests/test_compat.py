@@ -51,7 +51,9 @@ def pbrt_table():
     d = np.genfromtxt(CSV_PATH, delimiter=",", names=True)
     vec = lambda k: np.stack([d[f"{k}_x"], d[f"{k}_y"], d[f"{k}_z"]], axis=-1)  # noqa: E731
     return {
-        "params": dict(eta=1.55, sigma_a=d["sigma_a"][:, None], beta_m=d["beta_m"], beta_n=d["beta_n"], alpha=0.0),
+        "params": dict(
+            eta=1.55, sigma_a=d["sigma_a"][:, None], beta_m=d["beta_m"], beta_n=d["beta_n"], alpha=0.0
+        ),
         "h": d["h"],
         "wo": vec("wo"),
         "wi": vec("wi"),
@@ -280,7 +282,9 @@ def test_mitsuba_gamma_i_quirk_matters():
     ref = peers.mitsuba_hair_eval(wi, wo, **kw)
     h = -wi[:, 0] / np.sqrt(wi[:, 0] ** 2 + wi[:, 2] ** 2)
     bcsdf = jax.jit(hairjax.bcsdf, static_argnames="longitudinal")
-    plain = np.asarray(bcsdf(_mitsuba_params(kw), wi[:, [1, 0, 2]], wo[:, [1, 0, 2]], h, longitudinal="mitsuba"))
+    plain = np.asarray(
+        bcsdf(_mitsuba_params(kw), wi[:, [1, 0, 2]], wo[:, [1, 0, 2]], h, longitudinal="mitsuba")
+    )
     err = np.abs(plain - ref).max(axis=-1) / np.abs(ref).max()
     assert err[wi[:, 2] > 0].max() < 1e-4
     assert err[wi[:, 2] < 0].max() > 0.1

@@ -63,7 +63,11 @@ def test_unpolarised_fresnel_fractions():
     keep = ref_t > 1e-6
     np.testing.assert_allclose(np.asarray(geo.one_minus_f)[keep], ref_t[keep], rtol=1e-8)
 
-    grid = np.array(np.meshgrid((-1.0, 0.3, 1.0), (0.0, 1e-7, 0.5, 1.0), (1.0, 1.0 + 1e-6, 1.55, 1e3, 1e9, 1e15), indexing="ij")).reshape(3, -1)
+    grid = np.array(
+        np.meshgrid(
+            (-1.0, 0.3, 1.0), (0.0, 1e-7, 0.5, 1.0), (1.0, 1.0 + 1e-6, 1.55, 1e3, 1e9, 1e15), indexing="ij"
+        )
+    ).reshape(3, -1)
     for dtype in ("float32", "float64"):
         h, cos_theta, eta = (jnp.asarray(x, dtype) for x in grid)
         sin_theta = jnp.sqrt(1.0 - cos_theta * cos_theta)
@@ -157,9 +161,13 @@ def test_channel_axis_broadcasts():
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_dtype_follows_inputs(dtype):
     h = jnp.asarray(0.3, dtype)
-    out = hairjax.attenuation(1, h, jnp.asarray(0.2, dtype), jnp.asarray(1.55, dtype), jnp.asarray([0.1, 0.2], dtype))
+    out = hairjax.attenuation(
+        1, h, jnp.asarray(0.2, dtype), jnp.asarray(1.55, dtype), jnp.asarray([0.1, 0.2], dtype)
+    )
     assert out.dtype == jnp.dtype(dtype)
-    assert hairjax.exit_azimuth(2, h, jnp.asarray(0.2, dtype), jnp.asarray(1.55, dtype)).dtype == jnp.dtype(dtype)
+    assert hairjax.exit_azimuth(2, h, jnp.asarray(0.2, dtype), jnp.asarray(1.55, dtype)).dtype == jnp.dtype(
+        dtype
+    )
     assert hairjax.fresnel(h, jnp.asarray(0.2, dtype), jnp.asarray(1.55, dtype)).dtype == jnp.dtype(dtype)
 
 
@@ -175,7 +183,12 @@ def test_check_grads_inside_domain(p):
     args = (jnp.array(0.37), jnp.array(0.41), jnp.array(1.55), jnp.array(0.8))
     check_grads(lambda h, t, e, s: hairjax.attenuation(p, h, t, e, s), args, order=2, modes=("fwd", "rev"))
     check_grads(lambda h, t, e: hairjax.exit_azimuth(p, h, t, e), args[:3], order=2, modes=("fwd", "rev"))
-    check_grads(lambda h, t, e, s: hairjax.attenuation_residual(p + 1, h, t, e, s), args, order=1, modes=("fwd", "rev"))
+    check_grads(
+        lambda h, t, e, s: hairjax.attenuation_residual(p + 1, h, t, e, s),
+        args,
+        order=1,
+        modes=("fwd", "rev"),
+    )
     check_grads(lambda h, t, e: hairjax.fresnel_components(h, t, e), args[:3], order=2, modes=("fwd", "rev"))
 
 
@@ -244,12 +257,16 @@ def test_safe_sqrt_and_safe_div_values_and_derivatives(dtype):
     xs = np.asarray(x, np.float64)
     expected = np.where(xs > 0, 0.5 / np.sqrt(np.where(xs > 0, xs, 1.0)), 0.0)
     np.testing.assert_allclose(np.asarray(d, np.float64), expected, rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(jax.vmap(jax.jacfwd(safe_sqrt))(x), np.float64), expected, rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(jax.jacfwd(safe_sqrt))(x), np.float64), expected, rtol=1e-6
+    )
     # Second derivative: -1 / (4 x^1.5) above 0 (it overflows float32 below x ~ 1e-25, as the
     # true value does), 0 at and below 0.
     x2 = x[jnp.asarray([0, 1, 2, 4, 5])]
     d2 = jax.vmap(jax.grad(jax.grad(safe_sqrt)))(x2)
-    np.testing.assert_allclose(np.asarray(d2, np.float64), [0.0, 0.0, 0.0, -0.25 * 0.25**-1.5, -0.25 * 4.0**-1.5], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(d2, np.float64), [0.0, 0.0, 0.0, -0.25 * 0.25**-1.5, -0.25 * 4.0**-1.5], rtol=1e-6
+    )
 
     a = jnp.asarray([3.0, -2.0, 5.0], dtype)
     b = jnp.asarray([2.0, 0.0, -4.0], dtype)
@@ -283,6 +300,8 @@ def test_div_by_nonnegative_values_and_derivatives(dtype):
         da, db = jax.vmap(mode(div_by_nonnegative, argnums=(0, 1)))(a, b)
         np.testing.assert_allclose(np.asarray(da, np.float64), expected_da, rtol=1e-6)
         np.testing.assert_allclose(np.asarray(db, np.float64), expected_db, rtol=1e-6)
-    g = jax.grad(lambda u, v: jnp.sum(jnp.asarray(1e30, dtype) * div_by_nonnegative(u, v)), argnums=(0, 1))(a[1:3], b[1:3])
+    g = jax.grad(lambda u, v: jnp.sum(jnp.asarray(1e30, dtype) * div_by_nonnegative(u, v)), argnums=(0, 1))(
+        a[1:3], b[1:3]
+    )
     np.testing.assert_array_equal(np.asarray(g[0]), 0.0)
     np.testing.assert_array_equal(np.asarray(g[1]), 0.0)

@@ -28,7 +28,9 @@ N = 320  # rays per evaluation: one shape for every test, so that each program c
 @jax.jit
 def _attenuations(h, theta, eta, sigma_a, section, phi):
     """[A_0, ..., A_5, A_{>= 3}] of hairjax.attenuation / attenuation_residual, stacked."""
-    lobes = [hairjax.attenuation(p, h, theta, eta, sigma_a, cross_section=section, phi=phi) for p in range(P_MAX)]
+    lobes = [
+        hairjax.attenuation(p, h, theta, eta, sigma_a, cross_section=section, phi=phi) for p in range(P_MAX)
+    ]
     lobes.append(hairjax.attenuation_residual(3, h, theta, eta, sigma_a, cross_section=section, phi=phi))
     return jnp.stack(lobes)
 
@@ -40,14 +42,17 @@ def _lobes(h, theta, eta, sigma_a, section, phi):
     lobes.append(hairjax.attenuation_residual(3, h, theta, eta, sigma_a, cross_section=section, phi=phi))
     if isinstance(section, hairjax.Ellipse) and section.rotation is None:
         return jnp.stack(lobes), None
-    return jnp.stack(lobes), jnp.stack([hairjax.exit_azimuth(p, h, theta, eta, cross_section=section, phi=phi)
-                                        for p in range(3)])
+    return jnp.stack(lobes), jnp.stack(
+        [hairjax.exit_azimuth(p, h, theta, eta, cross_section=section, phi=phi) for p in range(3)]
+    )
 
 
 @jax.jit
 def _azimuths(h, theta, eta, section, phi):
     """[Phi(0), ..., Phi(5)] of hairjax.exit_azimuth, stacked."""
-    return jnp.stack([hairjax.exit_azimuth(p, h, theta, eta, cross_section=section, phi=phi) for p in range(P_MAX)])
+    return jnp.stack(
+        [hairjax.exit_azimuth(p, h, theta, eta, cross_section=section, phi=phi) for p in range(P_MAX)]
+    )
 
 
 SHAPES = 8  # distinct (a, b) of the random cases: the tracer takes one shape per call
@@ -78,9 +83,20 @@ def _trace(a, b, rotation, theta, phi, h, eta, sigma_a, p_max=P_MAX):
     out = [np.zeros((p_max, N, 3)), np.zeros((p_max, N)), np.zeros((p_max, N), bool), np.zeros((N, 3))]
     for a0, b0 in dict.fromkeys(zip(a, b)):
         k = (a == a0) & (b == b0)
-        res = reference.trace_all(_wo(theta[k], phi[k] - rotation[k]), h[k], eta[k], sigma_a[k], p_max,
-                                  shape=reference.Ellipse(a0, b0))
-        out[0][:, k], out[1][:, k], out[2][:, k], out[3][k] = res.throughput, res.phi_diff, res.tir, res.residual
+        res = reference.trace_all(
+            _wo(theta[k], phi[k] - rotation[k]),
+            h[k],
+            eta[k],
+            sigma_a[k],
+            p_max,
+            shape=reference.Ellipse(a0, b0),
+        )
+        out[0][:, k], out[1][:, k], out[2][:, k], out[3][k] = (
+            res.throughput,
+            res.phi_diff,
+            res.tir,
+            res.residual,
+        )
     return out
 
 
@@ -141,7 +157,9 @@ def test_ellipse_energy_at_zero_absorption(rotation):
     _, _, _, theta, phi, h, eta, _ = _random_cases()
     zero = np.zeros((N, 3))
     for aspect in (0.5, 0.85, 1.0, 1.9):
-        section = hairjax.Ellipse(np.ones(N), np.full(N, aspect), None if rotation is None else np.full(N, rotation))
+        section = hairjax.Ellipse(
+            np.ones(N), np.full(N, aspect), None if rotation is None else np.full(N, rotation)
+        )
         lobes, _ = _lobes(h, theta, eta, zero, section, phi)
         np.testing.assert_allclose(np.asarray(lobes.sum(0)), 1.0, rtol=0, atol=1e-12)
 
@@ -158,10 +176,15 @@ def test_unit_ellipse_equals_circle_values_and_gradients():
     h = np.clip(h, -0.99, 0.99)
     unit = hairjax.Ellipse(np.ones(N), np.ones(N), rotation)
     circle = hairjax.Circle()
-    np.testing.assert_allclose(_attenuations(h, theta, eta, sigma_a, unit, phi),
-                               _attenuations(h, theta, eta, sigma_a, circle, phi), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(_azimuths(h, theta, eta, unit, phi), _azimuths(h, theta, eta, circle, phi),
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        _attenuations(h, theta, eta, sigma_a, unit, phi),
+        _attenuations(h, theta, eta, sigma_a, circle, phi),
+        rtol=0,
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(
+        _azimuths(h, theta, eta, unit, phi), _azimuths(h, theta, eta, circle, phi), rtol=0, atol=1e-12
+    )
 
     def loss(section, h, theta, eta, sigma_a):
         lobes, azimuths = _lobes(h, theta, eta, sigma_a, section, phi)
@@ -183,7 +206,9 @@ def test_ellipse_symmetries():
     np.testing.assert_allclose(phi_turned, phi_base, rtol=0, atol=1e-10)
     mirrored, phi_mirrored = _lobes(-h, theta, eta, sigma_a, hairjax.Ellipse(a, b, 2.0 * phi - rotation), phi)
     np.testing.assert_allclose(mirrored, base, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(reference.wrap_angle(np.asarray(phi_mirrored + phi_base))), 0.0, atol=1e-10)
+    np.testing.assert_allclose(
+        np.asarray(reference.wrap_angle(np.asarray(phi_mirrored + phi_base))), 0.0, atol=1e-10
+    )
 
 
 def _edge_points(dtype):
@@ -252,13 +277,16 @@ def test_random_orientation_is_the_width_weighted_average():
     k = random.orientations
     psi = np.pi * (np.arange(k) + 0.5) / k
     width = np.sqrt(np.sin(psi) ** 2 + 0.49 * np.cos(psi) ** 2)
-    each = np.stack([_lobes(h, theta, eta, sigma_a, hairjax.Ellipse(ones, 0.7 * ones, phi - q), phi)[0] for q in psi])
+    each = np.stack(
+        [_lobes(h, theta, eta, sigma_a, hairjax.Ellipse(ones, 0.7 * ones, phi - q), phi)[0] for q in psi]
+    )
     want = np.einsum("k,kpnc->pnc", width, each) / width.sum()
     got = np.asarray(_lobes(h, theta, eta, sigma_a, random, phi)[0])
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-15)
     # The same rays from another azimuth of wo (a turned frame): the same values.
-    np.testing.assert_allclose(np.asarray(_lobes(h, theta, eta, sigma_a, random, phi + 1.1)[0]), got, rtol=1e-10,
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(_lobes(h, theta, eta, sigma_a, random, phi + 1.1)[0]), got, rtol=1e-10, atol=1e-15
+    )
 
 
 def test_cross_section_errors():
@@ -369,8 +397,12 @@ def test_ellipse_sampling_weights_and_pdf():
     params, wo, u = _sampling_case([0.1, 0.3, 0.6])
     white, _, _ = _sampling_case([0.0, 0.0, 0.0])
     for section in SAMPLED_SECTIONS:
-        wi, density, weight = (np.asarray(x)[:N_SAMPLES] for x in _sample(params, wo, 0.4, u, cross_section=section))
-        np.testing.assert_allclose(np.asarray(_pdf(params, wo, wi, 0.4, cross_section=section)), density, rtol=1e-12)
+        wi, density, weight = (
+            np.asarray(x)[:N_SAMPLES] for x in _sample(params, wo, 0.4, u, cross_section=section)
+        )
+        np.testing.assert_allclose(
+            np.asarray(_pdf(params, wo, wi, 0.4, cross_section=section)), density, rtol=1e-12
+        )
         value = np.asarray(_bcsdf(params, wo, wi, 0.4, cross_section=section))
         np.testing.assert_allclose(weight * density[:, None], value, rtol=1e-10, atol=1e-300)
         _, _, weight = _sample(white, wo, 0.4, u, cross_section=section)
@@ -399,7 +431,10 @@ def test_ellipse_sampled_directions_follow_pdf():
 
     def p_value(observed, exp):
         small = exp < 5
-        obs, exp = np.append(observed[~small], observed[small].sum()), np.append(exp[~small], exp[small].sum())
+        obs, exp = (
+            np.append(observed[~small], observed[small].sum()),
+            np.append(exp[~small], exp[small].sum()),
+        )
         return stats.chi2.sf(np.sum((obs - exp) ** 2 / exp), obs.size - 1)
 
     edges = [np.linspace(-1, 1, n_z + 1), np.linspace(-np.pi, np.pi, n_phi + 1)]
@@ -452,7 +487,9 @@ def test_unit_ellipse_equals_circle_in_the_full_function():
     """
     params, wo, wi, h, u = _full_inputs()
     unit = hairjax.Ellipse(1.0, 1.0, 0.8)
-    for got, want in zip(_full_functions(params, unit, wo, wi, h, u), _full_functions(params, hairjax.Circle(), wo, wi, h, u)):
+    for got, want in zip(
+        _full_functions(params, unit, wo, wi, h, u), _full_functions(params, hairjax.Circle(), wo, wi, h, u)
+    ):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-13)
 
     g_e, g_c = (_near_far_grad(params, section, wo, wi, h)[0] for section in (unit, hairjax.Circle()))
@@ -491,7 +528,8 @@ def test_ellipse_full_function_gradients_match_finite_differences():
         return jnp.concatenate([near, far])
 
     args = (params.eta, params.sigma_a, params.beta_m, params.beta_n, params.alpha) + tuple(
-        jnp.asarray(x) for x in (1.1, 0.75, 0.6))
+        jnp.asarray(x) for x in (1.1, 0.75, 0.6)
+    )
     check_grads(f, args, order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
@@ -531,13 +569,27 @@ def test_far_field_lobes_match_traced_histograms():
         for rotation in (0.0, 0.6, 1.3):
             # The tracer: unrotated ellipse, incident azimuth turned by -rotation.
             h = rng.uniform(-1.0, 1.0, n)
-            res = reference.trace_all(_wo(theta_o, phi_o - rotation) * np.ones((n, 1)), h, eta, sigma, 3,
-                                      shape=reference.Ellipse(1.0, aspect))
+            res = reference.trace_all(
+                _wo(theta_o, phi_o - rotation) * np.ones((n, 1)),
+                h,
+                eta,
+                sigma,
+                3,
+                shape=reference.Ellipse(1.0, aspect),
+            )
             # The model: the far-field kernel's lobes at the bins' nodes.
             psi = phi_o - rotation
-            paths = traced_paths(jnp.asarray(eta), jnp.asarray([sigma]), jnp.asarray(np.cos(theta_o)),
-                                 Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))), 1.0, aspect,
-                                 p_max=3, order=16, panels=256)
+            paths = traced_paths(
+                jnp.asarray(eta),
+                jnp.asarray([sigma]),
+                jnp.asarray(np.cos(theta_o)),
+                Vec(jnp.asarray(np.cos(psi)), jnp.asarray(np.sin(psi))),
+                1.0,
+                aspect,
+                p_max=3,
+                order=16,
+                panels=256,
+            )
             lobes = convolve(paths, jnp.asarray(phi_nodes.ravel()), jnp.asarray(s), detector="logistic")
             for p in range(3):
                 model = (np.asarray(lobes[p])[:, 0].reshape(phi_nodes.shape) * w8 * half).sum(1)

@@ -80,15 +80,24 @@ for line, source in BLOCKS:
 def test_examples_run(page, blocks, tmp_path):
     """The page's python blocks, in a child process with the package's default settings
     (float32), in a fresh directory."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), MPLBACKEND="Agg")
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        MPLBACKEND="Agg",
+    )
     env.pop("JAX_ENABLE_X64", None)
     if jax.config.jax_compilation_cache_dir:  # tests/conftest.py
         env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
     program = f"PAGE = {page!r}\nBLOCKS = {[(line, src) for line, _, src in blocks]!r}\n" + _RUNNER
-    run = subprocess.run([sys.executable, "-c", program], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=1800)
+    run = subprocess.run(
+        [sys.executable, "-c", program], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1800
+    )
     first_lines = {line: src.strip().splitlines()[0] for line, _, src in blocks}
-    known = {line: KNOWN_BROKEN[page, first] for line, first in first_lines.items() if (page, first) in KNOWN_BROKEN}
+    known = {
+        line: KNOWN_BROKEN[page, first]
+        for line, first in first_lines.items()
+        if (page, first) in KNOWN_BROKEN
+    }
     failed = re.findall(r'^\{"failed": (\d+)\}$', run.stderr, re.M)
     if run.returncode != 0 and failed and int(failed[-1]) in known:
         pytest.xfail(f"{page}, block at line {failed[-1]}: {known[int(failed[-1])]}")

@@ -18,7 +18,14 @@ import hairjax
 from hairjax import export
 
 RESULT = {
-    "params": {"eta": 1.56, "sigma_a": [0.5, 0.9, 1.7], "beta_m": 0.24, "beta_n": 0.31, "alpha_deg": 2.5, "scale": 3.0},
+    "params": {
+        "eta": 1.56,
+        "sigma_a": [0.5, 0.9, 1.7],
+        "beta_m": 0.24,
+        "beta_n": 0.31,
+        "alpha_deg": 2.5,
+        "scale": 3.0,
+    },
     "channels": ["r", "g", "b"],
 }
 
@@ -35,7 +42,10 @@ def test_pbrt_line():
 
 def test_pbrt_spectral_line():
     """Spectral channels become pbrt's piecewise-linear "spectrum" (wavelength value pairs)."""
-    r = {"params": dict(RESULT["params"], sigma_a=[1.0, 0.7, 0.5, 0.4]), "channels": ["450", "550", "650", "700"]}
+    r = {
+        "params": dict(RESULT["params"], sigma_a=[1.0, 0.7, 0.5, 0.4]),
+        "channels": ["450", "550", "650", "700"],
+    }
     line = export.to_pbrt(r)
     assert '"spectrum sigma_a" [ 450 1 550 0.7 650 0.5 700 0.4 ]' in line
     with pytest.raises(ValueError, match="one entry per sigma_a channel"):
@@ -111,7 +121,9 @@ def test_blender_melanin_alternative_reproduces_pigment_absorption():
     """sigma_a made of Blender's own pigment constants maps back to its Melanin and Redness sliders."""
     m_true, red = 0.7, 0.2
     quantity = -math.log(1 - m_true)
-    sigma = quantity * (1 - red) * np.array([0.506, 0.841, 1.653]) + quantity * red * np.array([0.343, 0.733, 1.924])
+    sigma = quantity * (1 - red) * np.array([0.506, 0.841, 1.653]) + quantity * red * np.array(
+        [0.343, 0.733, 1.924]
+    )
     b = export.to_blender({"params": dict(RESULT["params"], sigma_a=list(sigma))})
     assert b["melanin"]["Melanin"] == pytest.approx(m_true, rel=1e-9)
     assert b["melanin"]["Melanin Redness"] == pytest.approx(red, rel=1e-9)
@@ -130,14 +142,18 @@ def test_unit_conversions_round_trip():
 
 def test_sources_and_formats():
     """HairParams and result dicts give the same text; unknown formats and bad results are errors."""
-    p = hairjax.HairParams.from_degrees(eta=1.56, sigma_a=(0.5, 0.9, 1.7), beta_m=0.24, beta_n=0.31, alpha_deg=2.5)
+    p = hairjax.HairParams.from_degrees(
+        eta=1.56, sigma_a=(0.5, 0.9, 1.7), beta_m=0.24, beta_n=0.31, alpha_deg=2.5
+    )
     assert export.to_pbrt(p) == export.to_pbrt(RESULT)
     assert export.export(RESULT, "pbrt").endswith("\n")
     assert json.loads(export.export(RESULT, "mitsuba"))["type"] == "hair"
     assert "ShaderNodeBsdfHairPrincipled" in export.export(RESULT, "blender")
     with pytest.raises(ValueError, match="to must be one of"):
         export.export(RESULT, "arnold")
-    with pytest.raises(hairjax.io.MeasurementFileError, match=r"params\.beta_n must be finite and in \(0, 1\], got 0"):
+    with pytest.raises(
+        hairjax.io.MeasurementFileError, match=r"params\.beta_n must be finite and in \(0, 1\], got 0"
+    ):
         export.to_pbrt({"params": dict(RESULT["params"], beta_n=0.0)})
     with pytest.raises(ValueError, match="4 channels"):
         export.to_blender({"params": dict(RESULT["params"], sigma_a=[1.0, 0.7, 0.5, 0.4])})

@@ -32,7 +32,9 @@ import hairjax
 from hairjax import _fit as F
 from hairjax import _simulate as S
 
-TRUTH = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5)
+TRUTH = hairjax.HairParams.from_degrees(
+    eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5
+)
 SCALE = 2.0
 # Five light inclinations; on- and near-cone azimuthal scans and incidence-plane scans (1028 samples).
 GEOMETRY = S.scan_geometry(n_phi=48, n_theta=32)
@@ -52,14 +54,30 @@ def _data(seed, **kw):
 
 
 def _vector(params, scale):
-    return np.array([float(params.eta), *np.asarray(params.sigma_a), float(params.beta_m), float(params.beta_n),
-                     float(params.alpha), float(scale)])
+    return np.array(
+        [
+            float(params.eta),
+            *np.asarray(params.sigma_a),
+            float(params.beta_m),
+            float(params.beta_n),
+            float(params.alpha),
+            float(scale),
+        ]
+    )
 
 
 def _stderr_vector(r):
     se = r.stderr
-    return np.array([float(se["eta"]), *np.asarray(se["sigma_a"]), float(se["beta_m"]), float(se["beta_n"]),
-                     float(se["alpha"]), float(se["scale"])])
+    return np.array(
+        [
+            float(se["eta"]),
+            *np.asarray(se["sigma_a"]),
+            float(se["beta_m"]),
+            float(se["beta_n"]),
+            float(se["alpha"]),
+            float(se["scale"]),
+        ]
+    )
 
 
 def _assert_targets(r, truth=TRUTH):
@@ -77,15 +95,24 @@ def _assert_targets(r, truth=TRUTH):
 def test_layout_model_equals_bcsdf_far(dtype):
     """far_field_rows reproduces bcsdf_far(params, wo, wi) at every sample, in float32 and float64."""
     d = _data(0)
-    d = hairjax.Measurements(*(jnp.asarray(getattr(d, k), dtype) for k in ("theta_i", "phi_i", "theta_o", "phi_o", "value", "sigma")),
-                             channels=d.channels)
+    d = hairjax.Measurements(
+        *(
+            jnp.asarray(getattr(d, k), dtype)
+            for k in ("theta_i", "phi_i", "theta_o", "phi_o", "value", "sigma")
+        ),
+        channels=d.channels,
+    )
     prob = F.fit_problem(d)
     p = jax.tree.map(lambda x: jnp.asarray(x, dtype), TRUTH)
-    f = F.far_field_rows(p.eta, p.sigma_a, p.beta_m, p.beta_n, p.alpha, prob.geometry, 64, 3, "exact", "logistic")
+    f = F.far_field_rows(
+        p.eta, p.sigma_a, p.beta_m, p.beta_n, p.alpha, prob.geometry, 64, 3, "exact", "logistic"
+    )
     ref = hairjax.bcsdf_far(p, d.wo, d.wi)
     assert f.dtype == jnp.dtype(dtype)
     tol = 1e-12 if dtype == "float64" else 2e-5
-    np.testing.assert_allclose(np.asarray(prob.to_samples(f)), np.asarray(ref), rtol=tol, atol=tol * float(jnp.max(ref)))
+    np.testing.assert_allclose(
+        np.asarray(prob.to_samples(f)), np.asarray(ref), rtol=tol, atol=tol * float(jnp.max(ref))
+    )
     # The layout holds every sample once and pads with zero weight.
     assert prob.index.shape == (d.num_samples,)
     assert int(jnp.sum(prob.weight[..., 0] > 0)) == d.num_samples
@@ -96,7 +123,13 @@ def test_structured_jacobian_equals_autodiff():
     g = S.scan_geometry(theta_i_deg=(-20.0, 30.0), n_phi=10, n_theta=6)
     d = S.add_noise(S.model_values(TRUTH, g, aperture_deg=0.0, order=64), geometry=g, seed=1)
     prob = F.fit_problem(d)
-    args = (jnp.asarray(1.55), jnp.asarray([0.5, 0.9, 1.7]), jnp.asarray(0.25), jnp.asarray(0.3), jnp.asarray(0.04))
+    args = (
+        jnp.asarray(1.55),
+        jnp.asarray([0.5, 0.9, 1.7]),
+        jnp.asarray(0.25),
+        jnp.asarray(0.3),
+        jnp.asarray(0.04),
+    )
     custom = lambda *a: F.far_field_rows(*a, prob.geometry, 32, 3, "exact", "logistic")  # noqa: E731
     plain = lambda *a: F._far_field_rows_plain(*a, prob.geometry, 32, 3, "exact", "logistic")  # noqa: E731
     fwd = jax.jit(lambda f: jax.jacfwd(f, argnums=range(5))(*args), static_argnums=0)
@@ -107,7 +140,10 @@ def test_structured_jacobian_equals_autodiff():
     for gc, gp in zip(rev(custom), rev(plain)):
         np.testing.assert_allclose(np.asarray(gc), np.asarray(gp), rtol=1e-11)
     # Second derivatives (used by the implicit function theorem) through the custom rule.
-    hess = jax.jit(lambda f: jax.hessian(lambda e, s: loss(f)(e, s, *args[2:]), argnums=(0, 1))(*args[:2]), static_argnums=0)
+    hess = jax.jit(
+        lambda f: jax.hessian(lambda e, s: loss(f)(e, s, *args[2:]), argnums=(0, 1))(*args[:2]),
+        static_argnums=0,
+    )
     for hc, hp in zip(jax.tree.leaves(hess(custom)), jax.tree.leaves(hess(plain))):
         np.testing.assert_allclose(np.asarray(hc), np.asarray(hp), rtol=1e-10)
 
@@ -127,8 +163,13 @@ def test_recovers_parameters_with_no_initial_guess():
 
 def test_recovers_parameters_from_twenty_percent_off():
     """Every parameter 20 % off (alternating up and down; scale unknown): the targets are met."""
-    init = {"eta": 1.55 * 1.2, "sigma_a": [0.545 * 0.8, 0.906 * 1.2, 1.781 * 0.8], "beta_m": 0.25 * 1.2, "beta_n": 0.3 * 0.8,
-            "alpha_deg": 2.5 * 1.2}
+    init = {
+        "eta": 1.55 * 1.2,
+        "sigma_a": [0.545 * 0.8, 0.906 * 1.2, 1.781 * 0.8],
+        "beta_m": 0.25 * 1.2,
+        "beta_n": 0.3 * 0.8,
+        "alpha_deg": 2.5 * 1.2,
+    }
     r = hairjax.fit(_data(12), init)
     _assert_targets(r)
     assert r.converged and r.trustworthy, r.warnings
@@ -182,7 +223,9 @@ def test_incidence_plane_only_is_not_a_confident_wrong_answer():
     wrong value.
     """
     g = S.scan_geometry(cone_offsets_deg=(), n_theta=40)
-    d = S.add_noise(S.model_values(TRUTH, g, aperture_deg=0.0), geometry=g, noise_relative=0.01, scale=SCALE, seed=5)
+    d = S.add_noise(
+        S.model_values(TRUTH, g, aperture_deg=0.0), geometry=g, noise_relative=0.01, scale=SCALE, seed=5
+    )
     r = hairjax.fit(d)
     z = (_vector(r.params, r.scale) - _vector(TRUTH, SCALE)) / _stderr_vector(r)
     print(r.table(TRUTH, SCALE), r.warnings)
@@ -197,7 +240,9 @@ def test_undetermined_parameter_is_reported():
     the same amount either way, so alpha is not determined (zero curvature at alpha = 0). The
     fit must say so, and must not call itself trustworthy."""
     g = S.scan_geometry(theta_i_deg=(0.0,), cone_offsets_deg=(0.0,), plane=False, n_phi=90)
-    d = S.add_noise(S.model_values(TRUTH, g, aperture_deg=0.0), geometry=g, noise_relative=0.01, scale=SCALE, seed=5)
+    d = S.add_noise(
+        S.model_values(TRUTH, g, aperture_deg=0.0), geometry=g, noise_relative=0.01, scale=SCALE, seed=5
+    )
     r = hairjax.fit(d)
     assert not r.trustworthy
     assert any("alpha is not determined" in w for w in r.warnings), r.warnings
@@ -270,7 +315,9 @@ def test_other_solvers_reach_the_same_optimum(solver):
 def test_aperture_model_removes_the_aperture_bias():
     """Data through a 1 deg aperture: modelling it lowers chi^2 and brings beta_m closer to the truth."""
     g = S.scan_geometry(n_phi=48, n_theta=32)
-    d = S.add_noise(S.model_values(TRUTH, g, aperture_deg=1.0), geometry=g, noise_relative=0.01, scale=SCALE, seed=17)
+    d = S.add_noise(
+        S.model_values(TRUTH, g, aperture_deg=1.0), geometry=g, noise_relative=0.01, scale=SCALE, seed=17
+    )
     point = hairjax.fit(d)
     disc = hairjax.fit(d, aperture_deg=1.0)
     assert disc.chi2 < point.chi2
@@ -279,7 +326,9 @@ def test_aperture_model_removes_the_aperture_bias():
 
 def test_bad_values_and_options_are_errors_naming_them():
     d = _data(0)
-    bad = hairjax.Measurements(d.theta_i, d.phi_i, d.theta_o, d.phi_o, d.value.at[3, 1].set(jnp.nan), d.sigma, channels=d.channels)
+    bad = hairjax.Measurements(
+        d.theta_i, d.phi_i, d.theta_o, d.phi_o, d.value.at[3, 1].set(jnp.nan), d.sigma, channels=d.channels
+    )
     with pytest.raises(ValueError, match="data.value must be finite"):
         hairjax.fit(bad)
     with pytest.raises(ValueError, match="solver must be one of"):
@@ -294,13 +343,19 @@ def test_bad_values_and_options_are_errors_naming_them():
         hairjax.fit(d, free=("eta", "sigma_a", "beta_m", "beta_n", "scale"))
     with pytest.raises(ValueError, match=r"init eta must be finite and in \[1, inf\), got 0.9"):
         hairjax.fit(d, {"eta": 0.9})
-    with pytest.raises(ValueError, match=r"init beta_n must be finite and in \(0, 1\], got 0.0; init scale must be"):
+    with pytest.raises(
+        ValueError, match=r"init beta_n must be finite and in \(0, 1\], got 0.0; init scale must be"
+    ):
         hairjax.fit(d, {"beta_n": 0.0, "scale": -1.0})
     with pytest.raises(ValueError, match="init has unknown key"):
         hairjax.fit(d, {"ior": 1.5})
     with pytest.raises(ValueError, match="absorption='melanin' needs 3"):
-        hairjax.fit(hairjax.Measurements(d.theta_i, d.phi_i, d.theta_o, d.phi_o, d.value[:, :2], None, channels=("a", "b")),
-                    absorption="melanin")
+        hairjax.fit(
+            hairjax.Measurements(
+                d.theta_i, d.phi_i, d.theta_o, d.phi_o, d.value[:, :2], None, channels=("a", "b")
+            ),
+            absorption="melanin",
+        )
     with pytest.raises(ValueError, match="aperture_deg must be in"):
         hairjax.fit(d, aperture_deg=-1.0)
 
@@ -368,8 +423,12 @@ def test_batch_shards_over_devices():
         print(json.dumps(out))
         """
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
-               HAIRJAX_TEST_CACHE=jax.config.jax_compilation_cache_dir or "")
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        JAX_PLATFORMS="cpu",
+        HAIRJAX_TEST_CACHE=jax.config.jax_compilation_cache_dir or "",
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     pairs = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -389,7 +448,9 @@ def test_fit_to_3d_tracer_data():
     so (chi^2/dof warning, not trustworthy) rather than claim a perfect fit.
     """
     g = S.scan_geometry(n_phi=48, n_theta=32)
-    d = hairjax.simulate(TRUTH, g, source="reference", rays=200_000, scale=SCALE, noise_relative=0.01, seed=7, aperture_deg=0.5)
+    d = hairjax.simulate(
+        TRUTH, g, source="reference", rays=200_000, scale=SCALE, noise_relative=0.01, seed=7, aperture_deg=0.5
+    )
     r = hairjax.fit(d, aperture_deg=0.5)
     print(r.table(TRUTH, SCALE), r.chi2_per_dof, r.warnings)
     assert abs(float(r.params.eta) / 1.55 - 1) < 0.02
@@ -421,7 +482,9 @@ def test_single_starts_inside_the_mapped_basin_recover_the_truth():
     at a cost far above the basin's.
     """
     sig = np.asarray(hairjax.sigma_a_from_melanin(1.3), float)
-    truth = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=tuple(sig), beta_m=0.3, beta_n=0.3, alpha_deg=2.0)
+    truth = hairjax.HairParams.from_degrees(
+        eta=1.55, sigma_a=tuple(sig), beta_m=0.3, beta_n=0.3, alpha_deg=2.0
+    )
     d = hairjax.simulate(truth, S.scan_geometry(), scale=2.5, noise_relative=0.01, aperture_deg=0.0, seed=7)
     prob = hairjax.fit_problem(d)
     base = dict(eta=1.55, sigma_a=sig, beta_m=0.3, beta_n=0.3, alpha_deg=2.0)

@@ -25,7 +25,9 @@ from hairjax import _simulate as S
 from hairjax import cli, export, io
 from hairjax._tracer_data import lobe_values
 
-TRUTH = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5)
+TRUTH = hairjax.HairParams.from_degrees(
+    eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5
+)
 ASPECT, ROTATION_DEG = 0.7, 30.0
 _far = eqx.filter_jit(hairjax.bcsdf_far)
 _rows = jax.jit(F.far_field_rows, static_argnums=(6, 7, 8, 9, 11))
@@ -56,16 +58,42 @@ def test_layout_model_equals_bcsdf_far_for_ellipses():
     d = S.add_noise(np.ones((g["theta_i"].size, 3)), geometry=g)
     k, r0 = ASPECT, math.radians(ROTATION_DEG)
     prob = F.fit_problem(d, cross_section="ellipse")
-    assert prob.by_azimuth and prob.value.shape[0] < d.num_samples  # rows shared where (theta_o, phi_o - rotation) are
-    f = _rows(TRUTH.eta, TRUTH.sigma_a, TRUTH.beta_m, TRUTH.beta_n, TRUTH.alpha, prob.geometry, 16, 3,
-              "exact", "logistic", (jnp.asarray(k), jnp.asarray(r0)), "ellipse")
+    assert (
+        prob.by_azimuth and prob.value.shape[0] < d.num_samples
+    )  # rows shared where (theta_o, phi_o - rotation) are
+    f = _rows(
+        TRUTH.eta,
+        TRUTH.sigma_a,
+        TRUTH.beta_m,
+        TRUTH.beta_n,
+        TRUTH.alpha,
+        prob.geometry,
+        16,
+        3,
+        "exact",
+        "logistic",
+        (jnp.asarray(k), jnp.asarray(r0)),
+        "ellipse",
+    )
     section = hairjax.Ellipse(k**-0.5, k**0.5, r0 + jnp.asarray(g["rotation"]))
     ref = _far(TRUTH, d.wo, d.wi, cross_section=section, order=16)
     np.testing.assert_allclose(np.asarray(prob.to_samples(f)), np.asarray(ref), rtol=1e-12, atol=1e-13)
 
     prob = F.fit_problem(d, cross_section="random")
-    f = _rows(TRUTH.eta, TRUTH.sigma_a, TRUTH.beta_m, TRUTH.beta_n, TRUTH.alpha, prob.geometry, 16, 3,
-              "exact", "logistic", (jnp.asarray(k),), "random")
+    f = _rows(
+        TRUTH.eta,
+        TRUTH.sigma_a,
+        TRUTH.beta_m,
+        TRUTH.beta_n,
+        TRUTH.alpha,
+        prob.geometry,
+        16,
+        3,
+        "exact",
+        "logistic",
+        (jnp.asarray(k),),
+        "random",
+    )
     phi_o = np.asarray(d.phi_o)
     wo, wi = _turned(d.wo, -phi_o), _turned(d.wi, -phi_o)
     ref = _far(TRUTH, wo, wi, cross_section=hairjax.Ellipse(k**-0.5, k**0.5, None), order=16)
@@ -77,11 +105,20 @@ def test_structured_jacobian_equals_autodiff_in_the_shape():
     g = S.scan_geometry(theta_i_deg=(30.0,), n_phi=6, n_theta=3, cone_offsets_deg=(0.0,))
     d = S.add_noise(np.ones((g["theta_i"].size, 3)), geometry=g)
     prob = F.fit_problem(d, cross_section="ellipse")
-    args = (jnp.asarray(1.55), jnp.asarray([0.5, 0.9, 1.7]), jnp.asarray(0.25), jnp.asarray(0.3), jnp.asarray(0.04),
-            jnp.asarray(0.7), jnp.asarray(0.5))
+    args = (
+        jnp.asarray(1.55),
+        jnp.asarray([0.5, 0.9, 1.7]),
+        jnp.asarray(0.25),
+        jnp.asarray(0.3),
+        jnp.asarray(0.04),
+        jnp.asarray(0.7),
+        jnp.asarray(0.5),
+    )
 
     def model(f):
-        return lambda e, s, bm, bn, al, k, r: f(e, s, bm, bn, al, prob.geometry, 8, 3, "exact", "logistic", (k, r), "ellipse")
+        return lambda e, s, bm, bn, al, k, r: f(
+            e, s, bm, bn, al, prob.geometry, 8, 3, "exact", "logistic", (k, r), "ellipse"
+        )
 
     fwd = jax.jit(lambda f: jax.jacfwd(model(f), argnums=range(7))(*args), static_argnums=0)
     for jc, jp in zip(fwd(F.far_field_rows), fwd(F._far_field_rows_plain)):
@@ -113,8 +150,13 @@ def test_lobe_tracer_data_equal_the_model(section):
     else:
         cs, tol = _ellipse(rotation_deg=None), 3e-4
         phi_o = np.asarray(d.phi_o)
-        model = _far(TRUTH, _turned(d.wo, -phi_o), _turned(d.wi, -phi_o), order=512,
-                     cross_section=_ellipse(rotation_deg=None, orientations=64))
+        model = _far(
+            TRUTH,
+            _turned(d.wo, -phi_o),
+            _turned(d.wi, -phi_o),
+            order=512,
+            cross_section=_ellipse(rotation_deg=None, orientations=64),
+        )
     traced = lobe_values(TRUTH, g, rays=1024, cross_section=cs, orientations=64)
     model = np.asarray(model)
     assert np.max(np.abs(traced - model)) < tol * np.max(model)
@@ -138,19 +180,28 @@ def test_spread_tracer_marginal_of_an_ellipse_matches_the_model():
     s = -1.0 + (np.arange(n_theta) + 0.5) * 2.0 / n_theta
     ph = -np.pi + (np.arange(n_phi) + 0.5) * 2.0 * np.pi / n_phi
     ss, pp = np.meshgrid(s, ph, indexing="ij")
-    g = {"theta_i": np.full(ss.size, theta_l), "phi_i": np.full(ss.size, phi_l), "theta_o": np.arcsin(ss.ravel()),
-         "phi_o": pp.ravel()}
-    value, _, _ = S.tracer_values(p, g, aperture_deg=1.0, rays=200_000, p_max=4, tilt_std_deg=1.0, seed=2,
-                                  cross_section=section)
+    g = {
+        "theta_i": np.full(ss.size, theta_l),
+        "phi_i": np.full(ss.size, phi_l),
+        "theta_o": np.arcsin(ss.ravel()),
+        "phi_o": pp.ravel(),
+    }
+    value, _, _ = S.tracer_values(
+        p, g, aperture_deg=1.0, rays=200_000, p_max=4, tilt_std_deg=1.0, seed=2, cross_section=section
+    )
     a, b, r = float(section.a), float(section.b), float(section.rotation)
     width = lambda phi: np.sqrt((a * np.sin(phi - r)) ** 2 + (b * np.cos(phi - r)) ** 2)  # noqa: E731
     factor = np.cos(g["theta_o"]) * width(g["phi_o"]) / (math.cos(theta_l) * width(phi_l))
     tracer = (value * factor[:, None]).reshape(ss.shape + (3,)).sum(0) * (2.0 / n_theta)
     s_grid = -1.0 + (np.arange(200) + 0.5) * 2.0 / 200
-    wd = hairjax.io.direction(jnp.asarray(np.arcsin(s_grid))[:, None] + jnp.zeros((1, n_phi)),
-                              jnp.zeros((200, 1)) + jnp.asarray(ph)[None, :])
+    wd = hairjax.io.direction(
+        jnp.asarray(np.arcsin(s_grid))[:, None] + jnp.zeros((1, n_phi)),
+        jnp.zeros((200, 1)) + jnp.asarray(ph)[None, :],
+    )
     wl = hairjax.io.direction(jnp.full(wd.shape[:-1], theta_l), jnp.full(wd.shape[:-1], phi_l))
-    f = hairjax.bcsdf_far(p, wl, wd, detector="gaussian", order=512, p_max=4, residual=False, cross_section=section)
+    f = hairjax.bcsdf_far(
+        p, wl, wd, detector="gaussian", order=512, p_max=4, residual=False, cross_section=section
+    )
     model = np.asarray(f).sum(0) * (2.0 / 200)
     assert np.max(np.abs(tracer - model) / model.max(0)) < 0.03
 
@@ -191,12 +242,15 @@ def test_canonical_form_and_the_rig_rotation_column():
     g = S.scan_geometry(theta_i_deg=(-30.0, 30.0), n_phi=24, n_theta=8, rotations_deg=(0.0, 60.0))
     d = _model_data(_ellipse(), geometry=g)
     # A start on the other branch of the parameterisation: aspect 1 / 0.7 at 30 + 90 deg.
-    r = hairjax.fit(d, _start(aspect=1.0 / 0.75, rotation_deg=115.0), starts=1, cross_section="ellipse",
-                    order=256)
+    r = hairjax.fit(
+        d, _start(aspect=1.0 / 0.75, rotation_deg=115.0), starts=1, cross_section="ellipse", order=256
+    )
     assert r.aspect <= 1.0 and abs(r.aspect / ASPECT - 1) < 0.02
     assert abs(math.degrees(r.rotation) - ROTATION_DEG) < 3.0
     d2 = r.to_dict()
-    assert d2["cross_section"] == "ellipse" and d2["params"]["rotation_deg"] == pytest.approx(math.degrees(r.rotation))
+    assert d2["cross_section"] == "ellipse" and d2["params"]["rotation_deg"] == pytest.approx(
+        math.degrees(r.rotation)
+    )
 
 
 @pytest.mark.slow
@@ -205,8 +259,19 @@ def test_the_verdict_tells_a_circular_fit_of_an_elliptical_fiber():
     peak): the circular fit is not trustworthy (chi^2), the elliptical fit is, with eta within
     1 %, aspect within 2 %, rotation within 3 deg. (The floor: the model's residual lobe of an
     ellipse is approximate, docs/fitting.md §7, up to 20 % off in readings 1e-5 of the peak.)"""
-    d = S.simulate(TRUTH, GEOMETRY, source="reference", roughness="lobes", rays=1024, aperture_deg=0.0, scale=2.0,
-                   seed=5, noise_relative=0.02, noise_additive=1e-3, cross_section=_ellipse())
+    d = S.simulate(
+        TRUTH,
+        GEOMETRY,
+        source="reference",
+        roughness="lobes",
+        rays=1024,
+        aperture_deg=0.0,
+        scale=2.0,
+        seed=5,
+        noise_relative=0.02,
+        noise_additive=1e-3,
+        cross_section=_ellipse(),
+    )
     circle = hairjax.fit(d)
     assert not circle.trustworthy and any("chi2/dof" in w for w in circle.warnings)
     ellipse = hairjax.fit(d, cross_section="ellipse", order=256)
@@ -250,8 +315,16 @@ def test_circular_fit_ignores_the_rotation_column():
     """A circle is unchanged by turning it: the rotation column changes no value of a circular fit."""
     g = S.scan_geometry(theta_i_deg=(-30.0, 30.0), n_phi=16, n_theta=6)
     d = S.add_noise(S.model_values(TRUTH, g, aperture_deg=0.0), geometry=g, scale=2.0, seed=1)
-    turned = hairjax.Measurements(d.theta_i, d.phi_i, d.theta_o, d.phi_o, d.value, d.sigma, channels=d.channels,
-                                  rotation=np.linspace(0.0, 1.0, d.num_samples))
+    turned = hairjax.Measurements(
+        d.theta_i,
+        d.phi_i,
+        d.theta_o,
+        d.phi_o,
+        d.value,
+        d.sigma,
+        channels=d.channels,
+        rotation=np.linspace(0.0, 1.0, d.num_samples),
+    )
     a, b = hairjax.fit(d), hairjax.fit(turned)
     np.testing.assert_array_equal(a.model, b.model)
     assert a.to_dict()["params"] == b.to_dict()["params"] and "aspect" not in a.to_dict()["params"]
@@ -268,7 +341,10 @@ def test_csv_rotation_column_round_trip(tmp_path):
     d = S.add_noise(np.ones((g["theta_i"].size, 2)), geometry=g, channels=("r", "g"))
     path = tmp_path / "rot.csv"
     io.write_measurements(path, d)
-    assert path.read_text().splitlines()[0] == "theta_i,phi_i,theta_o,phi_o,rotation_deg,value_r,value_g,sigma_r,sigma_g"
+    assert (
+        path.read_text().splitlines()[0]
+        == "theta_i,phi_i,theta_o,phi_o,rotation_deg,value_r,value_g,sigma_r,sigma_g"
+    )
     back = io.read_measurements(path)
     np.testing.assert_allclose(np.asarray(back.rotation), g["rotation"], rtol=0, atol=1e-14)
     assert io.read_measurements(path).take([0, 2]).rotation.shape == (2,)
@@ -280,11 +356,18 @@ def test_csv_rotation_column_round_trip(tmp_path):
     "text, messages",
     [
         (HEADER + "10,0,-10,170,abc,0.5,0.01\n", ["line 2, column 5 'rotation_deg': 'abc' is not a number"]),
-        ("# c\n" + HEADER + "10,0,-10,170,0,0.5,0.01\n10,0,-10,170,inf,0.5,0.01\n",
-         ["line 4, column 5 'rotation_deg': inf is not finite"]),
-        (HEADER.replace("rotation_deg", "rotation_deg,rotation_deg") + "1,2,3,4,5,6,7,8\n",
-         ["column 6 'rotation_deg' repeats column 5"]),
-        (HEADER.replace("rotation_deg", "rotation") + "1,2,3,4,5,6,7\n", ["column 5 'rotation' is not one of"]),
+        (
+            "# c\n" + HEADER + "10,0,-10,170,0,0.5,0.01\n10,0,-10,170,inf,0.5,0.01\n",
+            ["line 4, column 5 'rotation_deg': inf is not finite"],
+        ),
+        (
+            HEADER.replace("rotation_deg", "rotation_deg,rotation_deg") + "1,2,3,4,5,6,7,8\n",
+            ["column 6 'rotation_deg' repeats column 5"],
+        ),
+        (
+            HEADER.replace("rotation_deg", "rotation") + "1,2,3,4,5,6,7\n",
+            ["column 5 'rotation' is not one of"],
+        ),
     ],
 )
 def test_csv_rotation_column_errors_name_line_and_column(text, messages):
@@ -296,8 +379,16 @@ def test_csv_rotation_column_errors_name_line_and_column(text, messages):
 
 ELLIPSE_RESULT = {
     "cross_section": "ellipse",
-    "params": {"eta": 1.55, "sigma_a": [0.5, 0.9, 1.7], "beta_m": 0.25, "beta_n": 0.3, "alpha_deg": 2.5, "scale": 2.0,
-               "aspect": 0.7, "rotation_deg": 30.0},
+    "params": {
+        "eta": 1.55,
+        "sigma_a": [0.5, 0.9, 1.7],
+        "beta_m": 0.25,
+        "beta_n": 0.3,
+        "alpha_deg": 2.5,
+        "scale": 2.0,
+        "aspect": 0.7,
+        "rotation_deg": 30.0,
+    },
     "channels": ["r", "g", "b"],
 }
 
@@ -351,13 +442,60 @@ def test_cli_simulate_fit_export_of_an_elliptical_fiber(tmp_path, capsys, monkey
     hairjax fit --cross-section ellipse writes the shape; export to pbrt warns on stderr."""
     monkeypatch.setenv("HAIRJAX_CACHE", jax.config.jax_compilation_cache_dir or "off")
     csv, res = tmp_path / "d.csv", tmp_path / "r.json"
-    assert cli.main(["--quiet", "simulate", "--out", str(csv), "--source", "reference", "--roughness", "lobes",
-                     "--rays", "512", "--aspect", "0.7", "--rotation-deg", "30", "--rotations", "0,60",
-                     "--theta-i=-30,30", "--n-phi", "16", "--n-theta", "6", "--scale", "2"]) == 0
+    assert (
+        cli.main(
+            [
+                "--quiet",
+                "simulate",
+                "--out",
+                str(csv),
+                "--source",
+                "reference",
+                "--roughness",
+                "lobes",
+                "--rays",
+                "512",
+                "--aspect",
+                "0.7",
+                "--rotation-deg",
+                "30",
+                "--rotations",
+                "0,60",
+                "--theta-i=-30,30",
+                "--n-phi",
+                "16",
+                "--n-theta",
+                "6",
+                "--scale",
+                "2",
+            ]
+        )
+        == 0
+    )
     text = csv.read_text()
-    assert '"cross_section": "ellipse", "aspect": 0.7, "rotation_deg": 30.0' in text and ",rotation_deg," in text
-    assert cli.main(["--quiet", "fit", str(csv), "--out", str(res), "--cross-section", "ellipse", "--order", "128",
-                     "--init", "aspect=0.75,rotation_deg=33", "--starts", "2"]) == 0
+    assert (
+        '"cross_section": "ellipse", "aspect": 0.7, "rotation_deg": 30.0' in text and ",rotation_deg," in text
+    )
+    assert (
+        cli.main(
+            [
+                "--quiet",
+                "fit",
+                str(csv),
+                "--out",
+                str(res),
+                "--cross-section",
+                "ellipse",
+                "--order",
+                "128",
+                "--init",
+                "aspect=0.75,rotation_deg=33",
+                "--starts",
+                "2",
+            ]
+        )
+        == 0
+    )
     assert "rotation (deg)" in capsys.readouterr().out
     r = json.loads(res.read_text())
     assert r["cross_section"] == "ellipse" and abs(r["params"]["aspect"] / 0.7 - 1) < 0.03

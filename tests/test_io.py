@@ -21,8 +21,13 @@ def _data(n=7, channels=("r", "g", "b"), sigma=True, seed=0):
     rng = np.random.default_rng(seed)
     v = rng.uniform(0.0, 2.0, (n, len(channels)))
     return io.Measurements.from_degrees(
-        rng.uniform(-80, 80, n), rng.uniform(-180, 180, n), rng.uniform(-80, 80, n), rng.uniform(-180, 180, n), v,
-        0.01 * v + 1e-3 if sigma else None, channels=channels,
+        rng.uniform(-80, 80, n),
+        rng.uniform(-180, 180, n),
+        rng.uniform(-80, 80, n),
+        rng.uniform(-180, 180, n),
+        v,
+        0.01 * v + 1e-3 if sigma else None,
+        channels=channels,
     )
 
 
@@ -38,7 +43,9 @@ def test_round_trip_is_exact(tmp_path):
     np.testing.assert_array_equal(np.asarray(back.value), np.asarray(d.value))
     np.testing.assert_array_equal(np.asarray(back.sigma), np.asarray(d.sigma))
     for name in ("theta_i", "phi_i", "theta_o", "phi_o"):
-        np.testing.assert_allclose(np.asarray(getattr(back, name)), np.asarray(getattr(d, name)), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(
+            np.asarray(getattr(back, name)), np.asarray(getattr(d, name)), rtol=0, atol=1e-14
+        )
 
 
 def test_spectral_channels_and_no_sigma(tmp_path):
@@ -74,14 +81,38 @@ def test_comments_blank_lines_and_spaces_are_accepted():
         ("theta_i,phi_i,phi_o,value_r\n1,2,3,4\n", ["line 1 (header): required column 'theta_o' is missing"]),
         ("theta_i,phi_i,theta_0,phi_o,value_r\n1,2,3,4,5\n", ["column 3 'theta_0' is not one of"]),
         ("theta_i,phi_i,theta_o,phi_o\n1,2,3,4\n", ["no value_<channel> column"]),
-        ("theta_i,phi_i,theta_o,phi_o,value_r,value_r\n1,2,3,4,5,6\n", ["column 6 'value_r' repeats column 5"]),
-        ("theta_i,phi_i,theta_o,phi_o,value_r,value_g,sigma_r\n1,2,3,4,5,6,7\n", ["column 'sigma_g' is missing"]),
-        ("theta_i,phi_i,theta_o,phi_o,value_r,sigma_x\n1,2,3,4,5,6\n", ["'sigma_x' has no matching 'value_x'"]),
-        (HEADER + "10,0,-10,170,abc,0.25,0.125,0.005,0.0025,0.00125\n", ["line 2, column 5 'value_r': 'abc' is not a number"]),
-        (HEADER + "10,0,-10,170,nan,0.25,0.125,0.005,0.0025,0.00125\n", ["line 2, column 5 'value_r': nan is not finite"]),
-        (HEADER + "10,0,-10,inf,1,0.25,0.125,0.005,0.0025,0.00125\n", ["line 2, column 4 'phi_o': inf is not finite"]),
-        (HEADER + "10,0,-95,170,1,0.25,0.125,0.005,0.0025,0.00125\n", ["line 2, column 3 'theta_o': -95 is outside [-90, 90]"]),
-        (HEADER + "10,0,-10,170,1,0.25,0.125,0.005,0,0.00125\n", ["line 2, column 9 'sigma_g': 0 must be > 0"]),
+        (
+            "theta_i,phi_i,theta_o,phi_o,value_r,value_r\n1,2,3,4,5,6\n",
+            ["column 6 'value_r' repeats column 5"],
+        ),
+        (
+            "theta_i,phi_i,theta_o,phi_o,value_r,value_g,sigma_r\n1,2,3,4,5,6,7\n",
+            ["column 'sigma_g' is missing"],
+        ),
+        (
+            "theta_i,phi_i,theta_o,phi_o,value_r,sigma_x\n1,2,3,4,5,6\n",
+            ["'sigma_x' has no matching 'value_x'"],
+        ),
+        (
+            HEADER + "10,0,-10,170,abc,0.25,0.125,0.005,0.0025,0.00125\n",
+            ["line 2, column 5 'value_r': 'abc' is not a number"],
+        ),
+        (
+            HEADER + "10,0,-10,170,nan,0.25,0.125,0.005,0.0025,0.00125\n",
+            ["line 2, column 5 'value_r': nan is not finite"],
+        ),
+        (
+            HEADER + "10,0,-10,inf,1,0.25,0.125,0.005,0.0025,0.00125\n",
+            ["line 2, column 4 'phi_o': inf is not finite"],
+        ),
+        (
+            HEADER + "10,0,-95,170,1,0.25,0.125,0.005,0.0025,0.00125\n",
+            ["line 2, column 3 'theta_o': -95 is outside [-90, 90]"],
+        ),
+        (
+            HEADER + "10,0,-10,170,1,0.25,0.125,0.005,0,0.00125\n",
+            ["line 2, column 9 'sigma_g': 0 must be > 0"],
+        ),
         (HEADER + "10,0,-10,170,1\n", ["line 2: 5 fields, the header has 10"]),
         ("", ["no header line"]),
         (HEADER, ["no data rows"]),
@@ -130,7 +161,16 @@ def test_atomic_write_replaces_whole_or_keeps_old(tmp_path):
 
 
 def test_result_files_are_validated(tmp_path):
-    good = {"params": {"eta": 1.55, "sigma_a": [0.5, 0.8, 1.6], "beta_m": 0.3, "beta_n": 0.3, "alpha_deg": 2.0, "scale": 1.0}}
+    good = {
+        "params": {
+            "eta": 1.55,
+            "sigma_a": [0.5, 0.8, 1.6],
+            "beta_m": 0.3,
+            "beta_n": 0.3,
+            "alpha_deg": 2.0,
+            "scale": 1.0,
+        }
+    }
     p = tmp_path / "r.json"
     io.write_result(p, good)
     assert io.read_result(p)["params"]["eta"] == 1.55
@@ -142,7 +182,9 @@ def test_result_files_are_validated(tmp_path):
     io.write_result(p, bad)
     with pytest.raises(io.MeasurementFileError) as e:
         io.read_result(p)
-    assert "params.beta_m must be finite and in (0, 1], got 1.5" in str(e.value) and "params.scale is missing" in str(e.value)
+    assert "params.beta_m must be finite and in (0, 1], got 1.5" in str(
+        e.value
+    ) and "params.scale is missing" in str(e.value)
     p.write_text("{not json")
     with pytest.raises(io.MeasurementFileError, match="line 1, column 2: not valid JSON"):
         io.read_result(p)

@@ -166,8 +166,11 @@ def test_plugin_renders_an_elliptical_fiber_as_the_model_says():
     """An elliptical fiber of random orientation (aspect 0.7, cross_section="random") rendered by
     the plugin agrees with hairjax's exact near-field and far-field prediction for that section
     (experiments/render_check.py's criterion), and the same render misses the circle's."""
-    plugin = {"bsdf_type": "hairjax", "import": "hairjax.mitsuba",
-              "bsdf_extra": {"bessel": "exact", "cross_section": "random", "aspect": 0.7}}
+    plugin = {
+        "bsdf_type": "hairjax",
+        "import": "hairjax.mitsuba",
+        "bsdf_extra": {"bessel": "exact", "cross_section": "random", "aspect": 0.7},
+    }
     kwargs = dict(spp=64, rows=24, far_spp=256, far_rows=48, rel_limit=0.03, extra=plugin)
     configs = [("blond", "back"), ("brown", "front")]
     for record in rc.check("mitsuba", configs, aspect=0.7, **kwargs):

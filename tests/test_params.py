@@ -23,14 +23,19 @@ WI = np.array([-0.2, -0.3, 0.93]) / np.linalg.norm([-0.2, -0.3, 0.93])
 BAD = [
     (dict(eta=0.5), r"HairParams\.eta must be finite and in \[1, inf\), got 0\.5$"),
     (dict(eta=np.inf), r"HairParams\.eta must be finite and in \[1, inf\), got inf$"),
-    (dict(sigma_a=[0.2, -0.1, 0.3]), r"HairParams\.sigma_a must be finite and in \[0, inf\), got \[-0\.1\d*\] \(1 of 3"),
+    (
+        dict(sigma_a=[0.2, -0.1, 0.3]),
+        r"HairParams\.sigma_a must be finite and in \[0, inf\), got \[-0\.1\d*\] \(1 of 3",
+    ),
     (dict(beta_m=0.0), r"HairParams\.beta_m must be finite and in \(0, 1\], got 0\.0$"),
     (dict(beta_n=1.5), r"HairParams\.beta_n must be finite and in \(0, 1\], got 1\.5$"),
     (dict(alpha=np.nan), r"HairParams\.alpha must be finite, got nan$"),
 ]
 
 
-@pytest.mark.parametrize("kwargs, message", BAD, ids=[next(iter(k)) + "=" + str(next(iter(k.values()))) for k, _ in BAD])
+@pytest.mark.parametrize(
+    "kwargs, message", BAD, ids=[next(iter(k)) + "=" + str(next(iter(k.values()))) for k, _ in BAD]
+)
 def test_construction_refuses_concrete_values_out_of_range(kwargs, message):
     with pytest.raises(ValueError, match=message):
         HairParams(**kwargs)
@@ -42,7 +47,9 @@ def test_construction_names_every_bad_field_and_summarises_a_batch():
     with pytest.raises(ValueError, match=r"HairParams\.eta .*; HairParams\.beta_n "):
         HairParams(eta=0.9, beta_n=0.0)
     beta = np.linspace(0.5, 1.5, 1001)  # 500 values above 1
-    with pytest.raises(ValueError, match=r"HairParams\.beta_m must be finite and in \(0, 1\], got \[1\.001.*\] \(500 of 1001"):
+    with pytest.raises(
+        ValueError, match=r"HairParams\.beta_m must be finite and in \(0, 1\], got \[1\.001.*\] \(500 of 1001"
+    ):
         HairParams(beta_m=beta)
     with pytest.raises(ValueError, match=r"HairParams\.eta must be finite and in \[1, inf\), got 0\.8"):
         HairParams.from_degrees(eta=0.8)

@@ -24,7 +24,9 @@ def _close_figures():
 
 
 def _brown(wavelengths=None):
-    return hairjax.HairParams.from_degrees(sigma_a=hairjax.sigma_a_from_melanin(1.3, 0.2, wavelengths=wavelengths))
+    return hairjax.HairParams.from_degrees(
+        sigma_a=hairjax.sigma_a_from_melanin(1.3, 0.2, wavelengths=wavelengths)
+    )
 
 
 @pytest.mark.parametrize("fn", [plot.azimuthal_lobes, plot.longitudinal_lobes])
@@ -48,7 +50,9 @@ def test_lobes_sum_to_the_total():
     """The four lobe curves (luminance of R, TT, TRT, TRRT+) add up to the total curve."""
     ax_total = plot.azimuthal_lobes(_brown(), 0.2, num=181)
     fig = plt.figure()
-    ax_lobes = plot.azimuthal_lobes(_brown(), 0.2, num=181, mode="lobes", ax=fig.add_subplot(projection="polar"))
+    ax_lobes = plot.azimuthal_lobes(
+        _brown(), 0.2, num=181, mode="lobes", ax=fig.add_subplot(projection="polar")
+    )
     total = ax_total.lines[0].get_ydata()
     lobes = sum(line.get_ydata() for line in ax_lobes.lines if line.get_label().endswith("(Y)"))
     np.testing.assert_allclose(lobes, total, rtol=1e-9, atol=1e-12)

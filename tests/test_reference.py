@@ -25,9 +25,7 @@ def random_rays(n, seed, theta_max=1.4):
     rng = np.random.default_rng(seed)
     theta = rng.uniform(-theta_max, theta_max, n)
     phi = rng.uniform(-np.pi, np.pi, n)
-    wo = np.stack(
-        [np.sin(theta), np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], axis=-1
-    )
+    wo = np.stack([np.sin(theta), np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], axis=-1)
     h = rng.uniform(-1.0, 1.0, n)
     eta = rng.uniform(1.01, 3.0, n)
     return wo, h, eta
@@ -364,7 +362,9 @@ def test_bad_input_trace(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ref.trace(**args)
     p = args.pop("p")
-    with pytest.raises(ValueError, match=match.replace("p must", "p_max must") if "p must" in match else match):
+    with pytest.raises(
+        ValueError, match=match.replace("p must", "p_max must") if "p must" in match else match
+    ):
         ref.trace_all(p_max=p, **args)
 
 

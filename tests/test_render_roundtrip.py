@@ -88,7 +88,9 @@ def test_blender_huang_snippet_builds_the_node():
     inputs = node["inputs"]
     assert set(b["inputs"]) <= set(inputs)
     assert inputs["Aspect Ratio"] == pytest.approx(0.7, rel=1e-6)
-    np.testing.assert_allclose(inputs["Absorption Coefficient"], b["inputs"]["Absorption Coefficient"], rtol=1e-6)
+    np.testing.assert_allclose(
+        inputs["Absorption Coefficient"], b["inputs"]["Absorption Coefficient"], rtol=1e-6
+    )
     assert inputs["Offset"] == pytest.approx(-math.radians(rc.PARAMS["eta_high"]["alpha_deg"]), rel=1e-6)
 
 

@@ -69,7 +69,9 @@ def _weight_grid(n_samples, seed):
     """All (beta_m, beta_n, h, theta_o) combinations, tilt 3 deg, sigma_a = 0 (RGB)."""
     bm, bn, h, th = np.meshgrid(BETAS, BETAS, H_VALUES, THETA_O, indexing="ij")
     bm, bn, h, th = (a.reshape(-1, 1) for a in (bm, bn, h, th))  # (K, 1): one row per configuration
-    params = hairjax.HairParams(eta=1.55, sigma_a=(0.0, 0.0, 0.0), beta_m=bm, beta_n=bn, alpha=np.radians(3.0))
+    params = hairjax.HairParams(
+        eta=1.55, sigma_a=(0.0, 0.0, 0.0), beta_m=bm, beta_n=bn, alpha=np.radians(3.0)
+    )
     wo = _direction(th, 0.3 * th)  # (K, 1, 3)
     u = np.random.default_rng(seed).random((bm.shape[0], n_samples, 4))
     return params, wo, h, u
@@ -102,13 +104,20 @@ def test_weights_are_one_at_zero_absorption_and_pdf_matches(dtype):
     np.testing.assert_allclose(np.linalg.norm(wi, axis=-1), 1.0, atol=1e-6 if dtype == "float32" else 1e-13)
     tol = 1e-3 if dtype == "float32" else 1e-10
     assert np.abs(weight - 1.0).max() < tol
-    np.testing.assert_allclose(np.asarray(density_again, np.float64), density, rtol=1e-5 if dtype == "float32" else 1e-12)
+    np.testing.assert_allclose(
+        np.asarray(density_again, np.float64), density, rtol=1e-5 if dtype == "float32" else 1e-12
+    )
 
 
 @jax.jit
 def _sample_pbrt_weights(params, wo, h, u):
     wi, density, weight = hairjax.sample(params, wo, h, u, longitudinal="pbrt")
-    return density, weight, hairjax.pdf(params, wo, wi, h), hairjax.bcsdf(params, wo, wi, h, longitudinal="pbrt")
+    return (
+        density,
+        weight,
+        hairjax.pdf(params, wo, wi, h),
+        hairjax.bcsdf(params, wo, wi, h, longitudinal="pbrt"),
+    )
 
 
 @pytest.mark.slow
@@ -154,7 +163,13 @@ CHI2_CASES = [
 
 def _case_params(cases):
     bm, bn, h, th, alpha, sig = (np.asarray(c, float) for c in zip(*cases))
-    params = hairjax.HairParams(eta=1.55, sigma_a=sig[:, None, :], beta_m=bm[:, None], beta_n=bn[:, None], alpha=np.radians(alpha)[:, None])
+    params = hairjax.HairParams(
+        eta=1.55,
+        sigma_a=sig[:, None, :],
+        beta_m=bm[:, None],
+        beta_n=bn[:, None],
+        alpha=np.radians(alpha)[:, None],
+    )
     return params, _direction(th[:, None], 0.7), h[:, None]
 
 
@@ -168,10 +183,7 @@ def _chi2_data(n_samples=200_000, n_z=24, n_phi=48, order=8, seed=20261213):
     dirs, weights, z_edges, phi_edges = _sphere_rule(n_z, n_phi, order)
     flat = dirs.reshape(1, -1, 3)
     observed = np.stack(
-        [
-            np.histogram2d(w[:, 0], np.arctan2(w[:, 2], w[:, 1]), bins=[z_edges, phi_edges])[0]
-            for w in wi
-        ]
+        [np.histogram2d(w[:, 0], np.arctan2(w[:, 2], w[:, 1]), bins=[z_edges, phi_edges])[0] for w in wi]
     )
 
     def expected(p):
@@ -246,8 +258,16 @@ def _g(w):
 def _estimates(params, wo, h, u, w_uniform, w_quad, quad_weights, *, longitudinal):
     wi, _, weight = hairjax.sample(params, wo, h, u, longitudinal=longitudinal)
     sampled = weight * _g(wi)[..., None]
-    uniform = 4.0 * jnp.pi * hairjax.bcsdf(params, wo, w_uniform, h, longitudinal=longitudinal) * _g(w_uniform)[..., None]
-    quad = hairjax.bcsdf(params, wo, w_quad, h, longitudinal=longitudinal) * (_g(w_quad) * quad_weights)[..., None]
+    uniform = (
+        4.0
+        * jnp.pi
+        * hairjax.bcsdf(params, wo, w_uniform, h, longitudinal=longitudinal)
+        * _g(w_uniform)[..., None]
+    )
+    quad = (
+        hairjax.bcsdf(params, wo, w_quad, h, longitudinal=longitudinal)
+        * (_g(w_quad) * quad_weights)[..., None]
+    )
     return sampled, uniform, jnp.sum(quad, axis=0)
 
 
@@ -261,7 +281,9 @@ def test_sampled_and_uniform_estimates_agree(longitudinal):
 
     Expected value: 96 x 96 cell, 4 x 4 node Gauss-Legendre quadrature of bcsdf * g.
     """
-    params = hairjax.HairParams(eta=1.55, sigma_a=(0.3, 0.6, 1.2), beta_m=0.25, beta_n=0.35, alpha=np.radians(2.0))
+    params = hairjax.HairParams(
+        eta=1.55, sigma_a=(0.3, 0.6, 1.2), beta_m=0.25, beta_n=0.35, alpha=np.radians(2.0)
+    )
     wo, h, n = _direction(0.6, 0.4), 0.3, 100_000
     rng = np.random.default_rng(7)
     u = rng.random((n, 4))
@@ -270,7 +292,9 @@ def test_sampled_and_uniform_estimates_agree(longitudinal):
     dirs, weights, _, _ = _sphere_rule(96, 96, 4)
     sampled, uniform, quad = (
         np.asarray(a)
-        for a in _estimates(params, wo, h, u, w_uniform, dirs.reshape(-1, 3), weights.reshape(-1), longitudinal=longitudinal)
+        for a in _estimates(
+            params, wo, h, u, w_uniform, dirs.reshape(-1, 3), weights.reshape(-1), longitudinal=longitudinal
+        )
     )
     mean_s, se_s = sampled.mean(0), sampled.std(0) / np.sqrt(n)
     mean_u, se_u = uniform.mean(0), uniform.std(0) / np.sqrt(n)
@@ -287,10 +311,18 @@ def _edge_inputs():
     """h = +-1 and 0; grazing wo (theta_o = +-90 deg exactly and 89.4 deg), normal wo;
     beta_m = beta_n = 0.01 and 1; sigma_a = 0 (the residual's 0/0 edge) and > 0;
     u at 0, at 1 and inside."""
-    wo = np.concatenate([np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), _direction([1.56, -1.56, 0.0], [0.0, 2.0, -1.0])])
+    wo = np.concatenate(
+        [np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), _direction([1.56, -1.56, 0.0], [0.0, 2.0, -1.0])]
+    )
     h = np.array([-1.0, 1.0, 0.0])
     u = np.array(
-        [[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0], [0.3, 0.5, 0.25, 0.999999], [0.9, 1e-7, 0.75, 1e-7], [0.6, 0.5, 0.5, 0.5]]
+        [
+            [0.0, 0.0, 0.0, 0.0],
+            [1.0, 1.0, 1.0, 1.0],
+            [0.3, 0.5, 0.25, 0.999999],
+            [0.9, 1e-7, 0.75, 1e-7],
+            [0.6, 0.5, 0.5, 0.5],
+        ]
     )
     shape = (wo.shape[0], h.shape[0], u.shape[0])
     return (
@@ -343,7 +375,10 @@ def test_sample_gradients_match_finite_differences():
     constant, so the sample is a smooth function of the parameters for fixed u.
     Expected values: (loss(p + e d) - loss(p - e d)) / (2 e), e = 1e-6."""
     rng = np.random.default_rng(3)
-    params = _cast(hairjax.HairParams(eta=1.55, sigma_a=(0.3, 0.6, 1.2), beta_m=0.3, beta_n=0.4, alpha=np.radians(2.0)), "float64")
+    params = _cast(
+        hairjax.HairParams(eta=1.55, sigma_a=(0.3, 0.6, 1.2), beta_m=0.3, beta_n=0.4, alpha=np.radians(2.0)),
+        "float64",
+    )
     wo, h, u = _edge_inputs()
     wo = jnp.asarray(_direction(rng.uniform(-1.2, 1.2, wo.shape[:3]), 0.5))
     h, u = jnp.asarray(rng.uniform(-0.95, 0.95, h.shape)), jnp.asarray(rng.uniform(0.01, 0.99, u.shape))
@@ -353,7 +388,10 @@ def test_sample_gradients_match_finite_differences():
     for _ in range(3):
         d = rng.normal(size=flat_grad.shape)
         step = unravel(1e-6 * d)
-        fd = (loss(jax.tree_util.tree_map(jnp.add, params, step)) - loss(jax.tree_util.tree_map(jnp.subtract, params, step))) / 2e-6
+        fd = (
+            loss(jax.tree_util.tree_map(jnp.add, params, step))
+            - loss(jax.tree_util.tree_map(jnp.subtract, params, step))
+        ) / 2e-6
         assert float(flat_grad @ d) == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 

@@ -137,7 +137,9 @@ def test_select_model_without_x64_measures_against_a_float64_reference():
     env.pop("JAX_ENABLE_X64", None)
     if jax.config.jax_compilation_cache_dir:  # tests/conftest.py
         env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
-    run = subprocess.run([sys.executable, "-c", _WITHOUT_X64], env=env, capture_output=True, text=True, timeout=900)
+    run = subprocess.run(
+        [sys.executable, "-c", _WITHOUT_X64], env=env, capture_output=True, text=True, timeout=900
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout.strip().splitlines()[-1])
     assert out["x64"] is False

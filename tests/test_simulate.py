@@ -20,7 +20,9 @@ from hairjax import _simulate as S
 
 def test_scan_geometry_is_what_a_goniophotometer_does():
     """Azimuthal scans at theta_o = -theta_i + offset over the circle; plane scans at phi_o - phi_i in {0, 180}."""
-    g = S.scan_geometry(theta_i_deg=(20.0,), cone_offsets_deg=(0.0, 10.0), n_phi=36, n_theta=19, exclude_deg=5.0)
+    g = S.scan_geometry(
+        theta_i_deg=(20.0,), cone_offsets_deg=(0.0, 10.0), n_phi=36, n_theta=19, exclude_deg=5.0
+    )
     ti, to = np.degrees(g["theta_i"]), np.degrees(g["theta_o"])
     dphi = np.degrees(np.angle(np.exp(1j * (g["phi_o"] - g["phi_i"]))))
     az = g["kind"] == 0
@@ -30,7 +32,11 @@ def test_scan_geometry_is_what_a_goniophotometer_does():
     pl = g["kind"] == 1
     assert set(np.round(np.abs(dphi[pl]), 6)) <= {0.0, 180.0}
     # The detector is never within exclude_deg of the light.
-    cosang = np.sum(np.asarray(hairjax.io.direction(g["theta_i"], g["phi_i"])) * np.asarray(hairjax.io.direction(g["theta_o"], g["phi_o"])), -1)
+    cosang = np.sum(
+        np.asarray(hairjax.io.direction(g["theta_i"], g["phi_i"]))
+        * np.asarray(hairjax.io.direction(g["theta_o"], g["phi_o"])),
+        -1,
+    )
     assert np.all(cosang < math.cos(math.radians(5.0)))
     assert np.sum(pl) == 2 * 19 - 1  # the plane scan at phi_o = phi_i crosses the light at theta_o = 20 deg
     with pytest.raises(ValueError, match="n_phi"):
@@ -56,7 +62,14 @@ def test_model_readings_default_quadrature_matches_reference():
     a = S.model_values(p, g, aperture_deg=0.0)
     b = S.model_values(p, g, aperture_deg=0.0, azimuthal="reference")
     assert np.max(np.abs(a - b)) <= 1e-10 * np.max(b)
-    direct = np.asarray(hairjax.bcsdf_far(p, hairjax.io.direction(g["theta_o"], g["phi_o"]), hairjax.io.direction(g["theta_i"], g["phi_i"]), order=256))
+    direct = np.asarray(
+        hairjax.bcsdf_far(
+            p,
+            hairjax.io.direction(g["theta_o"], g["phi_o"]),
+            hairjax.io.direction(g["theta_i"], g["phi_i"]),
+            order=256,
+        )
+    )
     np.testing.assert_allclose(a, direct, rtol=1e-13, atol=0)
 
 
@@ -72,7 +85,9 @@ def test_noise_is_what_sigma_says():
     assert abs(z.std() - 1) < 4 / math.sqrt(2 * n)
     sig = np.asarray(d.sigma) / 7.0
     np.testing.assert_allclose(sig, np.sqrt((0.02 * clean) ** 2 + (0.005 * clean.max(0)) ** 2), rtol=1e-12)
-    out = S.add_noise(clean, geometry=g, noise_relative=0.0, noise_additive=1e-6, outlier_fraction=0.1, seed=5)
+    out = S.add_noise(
+        clean, geometry=g, noise_relative=0.0, noise_additive=1e-6, outlier_fraction=0.1, seed=5
+    )
     ratio = np.asarray(out.value)[:, 0] / clean[:, 0]
     frac = np.mean(ratio > 1.5)
     assert 0.08 < frac < 0.12 and ratio.max() <= 5.0 + 1e-6
@@ -100,7 +115,12 @@ def _sphere_grid(theta_l, n_theta=120, n_phi=72):
     ph = -np.pi + (np.arange(n_phi) + 0.5) * 2.0 * np.pi / n_phi
     ss, pp = np.meshgrid(s, ph, indexing="ij")
     n = ss.size
-    g = {"theta_i": np.full(n, theta_l), "phi_i": np.zeros(n), "theta_o": np.arcsin(ss.ravel()), "phi_o": pp.ravel()}
+    g = {
+        "theta_i": np.full(n, theta_l),
+        "phi_i": np.zeros(n),
+        "theta_o": np.arcsin(ss.ravel()),
+        "phi_o": pp.ravel(),
+    }
     return g, (2.0 / n_theta) * (2.0 * np.pi / n_phi), ss.shape
 
 
@@ -140,7 +160,10 @@ def test_tracer_azimuthal_marginal_matches_model_without_tilt():
     phis = g["phi_o"].reshape(shape)[0]
     s_grid = -1.0 + (np.arange(400) + 0.5) * 2.0 / 400
     t_grid = np.arcsin(s_grid)
-    wd = hairjax.io.direction(jnp.asarray(t_grid)[:, None] + jnp.zeros((1, shape[1])), jnp.zeros((400, 1)) + jnp.asarray(phis)[None, :])
+    wd = hairjax.io.direction(
+        jnp.asarray(t_grid)[:, None] + jnp.zeros((1, shape[1])),
+        jnp.zeros((400, 1)) + jnp.asarray(phis)[None, :],
+    )
     wl = hairjax.io.direction(jnp.full(wd.shape[:-1], theta_l), jnp.zeros(wd.shape[:-1]))
     f = hairjax.bcsdf_far(p, wl, wd, detector="gaussian", order=128, p_max=4, residual=False)
     model_marginal = np.asarray(f).sum(0) * (2.0 / 400)

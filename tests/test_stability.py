@@ -21,17 +21,25 @@ TOL, FLOOR = 1e-2, 1e-3
 # Parameter corners: each field at both ends of its range, plus the hard combinations
 # (smooth, clear, high index: the grazing residual; smooth, clear: TRT caustic at eta' ~ 2).
 BASE = dict(eta=1.55, sigma_a=0.5, beta_m=0.3, beta_n=0.3, alpha=math.radians(2.0))
-CASES = [BASE] + [dict(BASE, **{k: v}) for k, vs in {
-    "eta": (1.01, 2.0, 2.5),
-    "sigma_a": (0.0, 1e3),
-    "beta_m": (0.01, 1.0),
-    "beta_n": (0.01, 1.0),
-    "alpha": (0.0, math.radians(-8.0)),
-}.items() for v in vs] + [
-    dict(BASE, beta_m=0.01, beta_n=0.01, sigma_a=0.0),
-    dict(BASE, beta_m=0.01, beta_n=0.01, sigma_a=0.0, eta=2.5),
-    dict(BASE, beta_m=1.0, beta_n=1.0, sigma_a=1e3, eta=1.01),
-]
+CASES = (
+    [BASE]
+    + [
+        dict(BASE, **{k: v})
+        for k, vs in {
+            "eta": (1.01, 2.0, 2.5),
+            "sigma_a": (0.0, 1e3),
+            "beta_m": (0.01, 1.0),
+            "beta_n": (0.01, 1.0),
+            "alpha": (0.0, math.radians(-8.0)),
+        }.items()
+        for v in vs
+    ]
+    + [
+        dict(BASE, beta_m=0.01, beta_n=0.01, sigma_a=0.0),
+        dict(BASE, beta_m=0.01, beta_n=0.01, sigma_a=0.0, eta=2.5),
+        dict(BASE, beta_m=1.0, beta_n=1.0, sigma_a=1e3, eta=1.01),
+    ]
+)
 THETA_O = np.radians([-90.0, -60.0, -5.0, 0.0, 30.0, 89.9, 90.0])
 H = np.array([-1.0, -0.7, 0.0, 0.5, 0.999, 1.0])
 
@@ -51,7 +59,9 @@ def _directions():
 
 
 def _params(case, dtype):
-    return hairjax.HairParams(*(jnp.asarray(case[k], dtype) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha")))
+    return hairjax.HairParams(
+        *(jnp.asarray(case[k], dtype) for k in ("eta", "sigma_a", "beta_m", "beta_n", "alpha"))
+    )
 
 
 def _check(fn, with_h, dtype):
@@ -106,4 +116,3 @@ def test_far_default_matches_reference_where_resolved():
         v, r = np.asarray(far(prm, wo, wi)), np.asarray(ref(prm, wo, wi))
         err = np.max(np.abs(v - r) / np.maximum(np.abs(r), FLOOR))
         assert err <= TOL, f"far-field error {err:.2e} at {case}"
-

@@ -19,8 +19,13 @@ def test_optimistix_result_codes():
     names = _thirdparty.result_names()
     assert int(_thirdparty.result_code(optx.RESULTS.successful)) == 0, "optimistix RESULTS codes moved"
     assert names.get(0) == "successful", f"optimistix RESULTS names moved: {names}"
-    sol = optx.least_squares(lambda x, _: x**3 - 2.0, optx.LevenbergMarquardt(1e-12, 1e-12), jnp.asarray(5.0),
-                             max_steps=1, throw=False)
+    sol = optx.least_squares(
+        lambda x, _: x**3 - 2.0,
+        optx.LevenbergMarquardt(1e-12, 1e-12),
+        jnp.asarray(5.0),
+        max_steps=1,
+        throw=False,
+    )
     code = int(_thirdparty.result_code(sol.result))
     assert code != 0 and code in names, (code, names)
 
@@ -29,7 +34,9 @@ def test_jax_current_trace():
     """current_trace() returns a trace object, and a different one inside jit (what the
     deferred checks rely on); None would silently keep every check in the program."""
     outer = _thirdparty.current_trace()
-    assert outer is not None, "jax._src.core.trace_ctx.trace is gone: hairjax._thirdparty.current_trace needs updating"
+    assert outer is not None, (
+        "jax._src.core.trace_ctx.trace is gone: hairjax._thirdparty.current_trace needs updating"
+    )
     inner = []
     jax.jit(lambda x: inner.append(_thirdparty.current_trace()) or x)(1.0)
     assert inner[0] is not None and inner[0] is not outer

@@ -38,21 +38,47 @@ import time
 
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("--n", type=int, default=1_000_000, help="direction pairs (default 1e6)")
-ap.add_argument("--reps", type=int, default=5, help="timed repetitions; the fastest is reported (noise on a shared machine only adds time)")
+ap.add_argument(
+    "--reps",
+    type=int,
+    default=5,
+    help="timed repetitions; the fastest is reported (noise on a shared machine only adds time)",
+)
 ap.add_argument("--dtypes", default="float32,float64")
-ap.add_argument("--far-n", type=int, default=125_000,
-                help="pairs for bcsdf_far (default 1.25e5: 64 nodes each make it ~60x the near-field work; "
-                "--far-n 1000000 for the full set)")
+ap.add_argument(
+    "--far-n",
+    type=int,
+    default=125_000,
+    help="pairs for bcsdf_far (default 1.25e5: 64 nodes each make it ~60x the near-field work; "
+    "--far-n 1000000 for the full set)",
+)
 ap.add_argument("--far-chunk", type=int, default=62_500, help="pairs per bcsdf_far call (memory bound)")
-ap.add_argument("--chunk", type=int, default=None, help="pairs per call for the hairjax.chunked forward row (default: the library's, 2^18 float32 / 2^17 float64)")
-ap.add_argument("--grad-chunk", type=int, default=None, help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^16 / 2^15 in blocks of 2^15 / 2^14)")
+ap.add_argument(
+    "--chunk",
+    type=int,
+    default=None,
+    help="pairs per call for the hairjax.chunked forward row (default: the library's, 2^18 float32 / 2^17 float64)",
+)
+ap.add_argument(
+    "--grad-chunk",
+    type=int,
+    default=None,
+    help="pairs per call for hairjax.chunked_value_and_grad (default: the library's, 2^16 / 2^15 in blocks of 2^15 / 2^14)",
+)
 ap.add_argument("--no-far", action="store_true")
 ap.add_argument("--no-numpy", action="store_true")
-ap.add_argument("--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts")
-ap.add_argument("--interleaved", type=int, default=0, metavar="ROUNDS",
-                help="also time Mitsuba and hairjax's chunked forward and closed gradient (float32) in ROUNDS alternating rounds "
-                "(fastest of 3 calls each) and print the three target ratios per round (robust to the host's load drifting "
-                "between the rows)")
+ap.add_argument(
+    "--wide", action="store_true", help="set XLA_FLAGS=--xla_cpu_prefer_vector_width=512 before JAX starts"
+)
+ap.add_argument(
+    "--interleaved",
+    type=int,
+    default=0,
+    metavar="ROUNDS",
+    help="also time Mitsuba and hairjax's chunked forward and closed gradient (float32) in ROUNDS alternating rounds "
+    "(fastest of 3 calls each) and print the three target ratios per round (robust to the host's load drifting "
+    "between the rows)",
+)
 args = ap.parse_args()
 if args.wide:
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_prefer_vector_width=512").strip()
@@ -150,7 +176,7 @@ def chunked_fused(params, wo, wi, h, chunk):
     wo, wi, h = (np.asarray(x) for x in (wo, wi, h))  # host views: slicing is free
     values, grad = [], None
     for i in range(0, wo.shape[0], chunk):
-        s, g = _fused(params, wo[i:i + chunk], wi[i:i + chunk], h[i:i + chunk])
+        s, g = _fused(params, wo[i : i + chunk], wi[i : i + chunk], h[i : i + chunk])
         values.append(s)
         grad = g if grad is None else jax.tree.map(jnp.add, grad, g)
     return jnp.concatenate(values), grad
@@ -187,7 +213,9 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
         if longitudinal == "exact":
             g, tc_g = compiled(jax.grad(_sum_loss_closed), params, wo_j, wi_j, h_j)
             t_g = best_time(lambda: jax.block_until_ready(g(params, wo_j, wi_j, h_j)), reps)
-            rows.append(("hairjax bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g))
+            rows.append(
+                ("hairjax bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g)
+            )
             out["bcsdf[exact] closed"] = (t_f / n, t_g / n)
         if longitudinal == "mitsuba":
             out["values"] = np.asarray(f(params, wo_j, wi_j, h_j), np.float64)
@@ -201,13 +229,27 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     tc_f = time.perf_counter() - t0
     loss_c = _sum_loss
     t0 = time.perf_counter()
-    jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk))
+    jax.block_until_ready(
+        hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)
+    )
     tc_g = time.perf_counter() - t0
     t_f = best_time(lambda: run_c(params, wo_j, wi_j, h_j).block_until_ready(), reps)
-    t_g = best_time(lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)), reps)
+    t_g = best_time(
+        lambda: jax.block_until_ready(
+            hairjax.chunked_value_and_grad(loss_c, params, wo_j, wi_j, h_j, chunk=args.grad_chunk)
+        ),
+        reps,
+    )
     key = "chunked"
     rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward", dtype, t_f / n * 1e9, tc_f))
-    rows.append((f"hairjax chunked[{args.grad_chunk or 'default'}] bcsdf[exact] grad(5 params)", dtype, t_g / n * 1e9, tc_g))
+    rows.append(
+        (
+            f"hairjax chunked[{args.grad_chunk or 'default'}] bcsdf[exact] grad(5 params)",
+            dtype,
+            t_g / n * 1e9,
+            tc_g,
+        )
+    )
     out[key] = (t_f / n, t_g / n)
     t_fwd = t_f
     # The chunked drivers compile with hairjax.compiler_options() (512-bit vectors on CPU);
@@ -217,7 +259,14 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     jax.block_until_ready(run_d(params, wo_j, wi_j, h_j))
     tc_d = time.perf_counter() - t0
     t_d = best_time(lambda: run_d(params, wo_j, wi_j, h_j).block_until_ready(), reps)
-    rows.append((f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward, XLA default options", dtype, t_d / n * 1e9, tc_d))
+    rows.append(
+        (
+            f"hairjax chunked[{chunk or 'default'}] bcsdf[exact] forward, XLA default options",
+            dtype,
+            t_d / n * 1e9,
+            tc_d,
+        )
+    )
     out["chunked, XLA defaults"] = (t_d / n, None)  # forward only
     # The library's gradient chunk: 2^16 float32 pairs per call in two blocks of 2^15, the
     # closed-form adjoint's best block (20-25 % faster than 2^16, ~2x faster than 2^18;
@@ -228,7 +277,14 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     jax.block_until_ready(vg())
     tc_g = time.perf_counter() - t0
     t_g = best_time(lambda: jax.block_until_ready(vg()), reps)
-    rows.append((f"hairjax chunked[{grad_chunk}] bcsdf[exact] grad(5 params), gradient='closed'", dtype, t_g / n * 1e9, tc_g))
+    rows.append(
+        (
+            f"hairjax chunked[{grad_chunk}] bcsdf[exact] grad(5 params), gradient='closed'",
+            dtype,
+            t_g / n * 1e9,
+            tc_g,
+        )
+    )
     out["chunked closed"] = (t_fwd / n, t_g / n)
     # bcsdf_value_and_grad in calls of the gradient's block size (one block per call).
     fused_chunk = args.grad_chunk or hairjax._chunked._default_chunk(hairjax._tuning.GRADIENT_BLOCK, (wo_j,))
@@ -236,7 +292,9 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
     jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, fused_chunk))
     tc_g = time.perf_counter() - t0
     t_g = best_time(lambda: jax.block_until_ready(chunked_fused(params, wo_j, wi_j, h_j, fused_chunk)), reps)
-    rows.append((f"hairjax chunked[{fused_chunk}] bcsdf_value_and_grad (5 params)", dtype, t_g / n * 1e9, tc_g))
+    rows.append(
+        (f"hairjax chunked[{fused_chunk}] bcsdf_value_and_grad (5 params)", dtype, t_g / n * 1e9, tc_g)
+    )
     out["chunked fused"] = (t_fwd / n, t_g / n)
     if not args.no_far:
         m = args.far_chunk
@@ -246,7 +304,7 @@ def bench_hairjax(dtype, wo, wi, h, n, reps, rows, wi_m, wo_m):
         loss = lambda prm, a, b: hairjax.bcsdf_far(prm, a, b).sum()  # noqa: E731
         f, tc_f = compiled(fwd, params, wo_c, wi_c)
         g, tc_g = compiled(jax.grad(loss), params, wo_c, wi_c)
-        parts = [(wo_j[i * m:(i + 1) * m], wi_j[i * m:(i + 1) * m]) for i in range(chunks)]
+        parts = [(wo_j[i * m : (i + 1) * m], wi_j[i * m : (i + 1) * m]) for i in range(chunks)]
 
         def run_f():
             jax.block_until_ready([f(params, a, b) for a, b in parts])
@@ -331,7 +389,9 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
             "mitsuba forward": mf,
             "mitsuba grad": mg,
             "hairjax forward": lambda: forward(params, wo_j, wi_j, h_j).block_until_ready(),
-            "hairjax grad": lambda: jax.block_until_ready(hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j)),
+            "hairjax grad": lambda: jax.block_until_ready(
+                hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j)
+            ),
         }
         for f in calls.values():
             f()  # warm-up (compiles)
@@ -350,17 +410,28 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
     print(f"\ninterleaved, {rounds} rounds (float32, chunked drivers, ns per pair: fastest / median)")
     for k, v in ts.items():
         print(f"  {k:<16} {v.min():8.1f} / {np.median(v):8.1f}")
-    print("  after the rounds, each alone (fastest of 5 in a row): " + ", ".join(f"{k} {v:.1f}" for k, v in alone.items()))
-    targets = (("forward / Mitsuba", ts["hairjax forward"], ts["mitsuba forward"], 2.0),
-               ("closed grad / Mitsuba grad", ts["hairjax grad"], ts["mitsuba grad"], 0.4),
-               ("closed grad / forward", ts["hairjax grad"], ts["hairjax forward"], 3.0))
+    print(
+        "  after the rounds, each alone (fastest of 5 in a row): "
+        + ", ".join(f"{k} {v:.1f}" for k, v in alone.items())
+    )
+    targets = (
+        ("forward / Mitsuba", ts["hairjax forward"], ts["mitsuba forward"], 2.0),
+        ("closed grad / Mitsuba grad", ts["hairjax grad"], ts["mitsuba grad"], 0.4),
+        ("closed grad / forward", ts["hairjax grad"], ts["hairjax forward"], 3.0),
+    )
     summary = {}
     for name, a, b, target in targets:
         ratio = a / b
-        print(f"  {name:<27} median of per-round ratios {np.median(ratio):6.3f}, range {ratio.min():.3f}-{ratio.max():.3f}, "
-              f"<= {target} in {int((ratio <= target).sum())} of {rounds} rounds; fastest / fastest {a.min() / b.min():.3f}")
-        summary[name] = {"target": target, "median_ratio": float(np.median(ratio)),
-                         "rounds_met": int((ratio <= target).sum()), "fastest_over_fastest": float(a.min() / b.min())}
+        print(
+            f"  {name:<27} median of per-round ratios {np.median(ratio):6.3f}, range {ratio.min():.3f}-{ratio.max():.3f}, "
+            f"<= {target} in {int((ratio <= target).sum())} of {rounds} rounds; fastest / fastest {a.min() / b.min():.3f}"
+        )
+        summary[name] = {
+            "target": target,
+            "median_ratio": float(np.median(ratio)),
+            "rounds_met": int((ratio <= target).sum()),
+            "fastest_over_fastest": float(a.min() / b.min()),
+        }
     return {"rounds": rounds, "ns_per_pair_per_round": ts, "alone_ns_per_pair": alone, "ratios": summary}
 
 
@@ -383,8 +454,10 @@ def rel_diff(a, b):
 
 def main():
     n, reps = args.n, args.reps
-    print(f"hairjax {hairjax.__version__}, jax {jax.__version__}, {os.cpu_count()} CPU cores, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, N = {n}, reps = {reps} (fastest)")
+    print(
+        f"hairjax {hairjax.__version__}, jax {jax.__version__}, {os.cpu_count()} CPU cores, "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, N = {n}, reps = {reps} (fastest)"
+    )
     print(f"parameters: {PARAMS}; Mitsuba available: {HAVE_MITSUBA}")
     wi_m, wo_m = mitsuba_pairs(n)
     wo, wi, h = to_hairjax(wi_m, wo_m)
@@ -401,21 +474,41 @@ def main():
     for name, dt, ns, tc in rows:
         print(f"{name:<60} {dt:<8} {ns:>10.1f} {tc:>10.2f}")
 
-    record = {"n": n, "reps": reps, "parameters": PARAMS, "mitsuba_available": HAVE_MITSUBA,
-              "rows": [{"row": name, "dtype": dt, "ns_per_pair": ns, "compile_s": tc}
-                       for name, dt, ns, tc in rows],
-              "ratios": [], "agreement": {}}
+    record = {
+        "n": n,
+        "reps": reps,
+        "parameters": PARAMS,
+        "mitsuba_available": HAVE_MITSUBA,
+        "rows": [{"row": name, "dtype": dt, "ns_per_pair": ns, "compile_s": tc} for name, dt, ns, tc in rows],
+        "ratios": [],
+        "agreement": {},
+    }
     print("\nratios (same process, same pairs)")
     for dt, r in hj.items():
-        for key in ("compat.mitsuba_eval", "bcsdf[mitsuba]", "bcsdf[exact]", "bcsdf[exact] closed", "chunked",
-                    "chunked, XLA defaults", "chunked closed", "chunked fused", "far"):
+        for key in (
+            "compat.mitsuba_eval",
+            "bcsdf[mitsuba]",
+            "bcsdf[exact]",
+            "bcsdf[exact] closed",
+            "chunked",
+            "chunked, XLA defaults",
+            "chunked closed",
+            "chunked fused",
+            "far",
+        ):
             if key not in r:
                 continue
             tf, tg = r[key]
-            record["ratios"].append({"dtype": dt, "row": key, "grad_over_forward": tg / tf if tg else None,
-                                     "forward_over_mitsuba": tf / mit[0] if mit else None,
-                                     "grad_over_mitsuba_grad": tg / mit[1] if mit and tg else None,
-                                     "forward_over_numpy": tf / npy[dt][0] if dt in npy else None})
+            record["ratios"].append(
+                {
+                    "dtype": dt,
+                    "row": key,
+                    "grad_over_forward": tg / tf if tg else None,
+                    "forward_over_mitsuba": tf / mit[0] if mit else None,
+                    "grad_over_mitsuba_grad": tg / mit[1] if mit and tg else None,
+                    "forward_over_numpy": tf / npy[dt][0] if dt in npy else None,
+                }
+            )
             line = f"  {dt} {key:<22} grad/forward = " + (f"{tg / tf:5.2f}" if tg else "    -")
             if mit:
                 line += f" | forward / Mitsuba = {tf / mit[0]:6.2f} (target <= 2)"
@@ -427,14 +520,21 @@ def main():
         for dt, r in hj.items():
             if "values_compat" in r:
                 record["agreement"][f"compat.mitsuba_eval {dt}"] = rel_diff(r["values_compat"], mit[2])
-                print(f"  agreement compat.mitsuba_eval[{dt}, bessel='mitsuba'] vs Mitsuba: median / max relative "
-                      "difference = %.2e / %.2e" % rel_diff(r["values_compat"], mit[2]))
+                print(
+                    f"  agreement compat.mitsuba_eval[{dt}, bessel='mitsuba'] vs Mitsuba: median / max relative "
+                    "difference = %.2e / %.2e" % rel_diff(r["values_compat"], mit[2])
+                )
             record["agreement"][f"bcsdf[mitsuba] {dt}"] = rel_diff(r["values"], mit[2])
-            print(f"  agreement hairjax[{dt}, longitudinal='mitsuba'] vs Mitsuba: median / max relative difference "
-                  "= %.2e / %.2e" % rel_diff(r["values"], mit[2]))
+            print(
+                f"  agreement hairjax[{dt}, longitudinal='mitsuba'] vs Mitsuba: median / max relative difference "
+                "= %.2e / %.2e" % rel_diff(r["values"], mit[2])
+            )
         for dt, r in npy.items():
             record["agreement"][f"numpy {dt}"] = rel_diff(r[2], mit[2])
-            print(f"  agreement NumPy[{dt}] vs Mitsuba: median / max relative difference = %.2e / %.2e" % rel_diff(r[2], mit[2]))
+            print(
+                f"  agreement NumPy[{dt}] vs Mitsuba: median / max relative difference = %.2e / %.2e"
+                % rel_diff(r[2], mit[2])
+            )
         if "float32" in npy:
             print(f"  NumPy float32 forward / Mitsuba = {npy['float32'][0] / mit[0]:.1f}")
     if args.interleaved and HAVE_MITSUBA:

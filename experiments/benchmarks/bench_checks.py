@@ -44,7 +44,11 @@ def pairs(n, seed=0):
     rng = np.random.default_rng(seed)
     w = rng.normal(size=(2, n, 3))
     w /= np.linalg.norm(w, axis=-1, keepdims=True)
-    return (jnp.asarray(w[0], jnp.float32), jnp.asarray(w[1], jnp.float32), jnp.asarray(rng.uniform(-1, 1, n), jnp.float32))
+    return (
+        jnp.asarray(w[0], jnp.float32),
+        jnp.asarray(w[1], jnp.float32),
+        jnp.asarray(rng.uniform(-1, 1, n), jnp.float32),
+    )
 
 
 def back_to_back(n, rounds, calls=100):
@@ -54,7 +58,9 @@ def back_to_back(n, rounds, calls=100):
     # Fresh lambdas: jax caches traces per function, and the two programs must be traced apart.
     programs = {
         "check in the program (error_if)": jax.jit(lambda *a: hairjax.bcsdf(*a), compiler_options=opts),
-        "check returned (deferred)": jax.jit(_validate.deferred(lambda *a: hairjax.bcsdf(*a)), compiler_options=opts),
+        "check returned (deferred)": jax.jit(
+            _validate.deferred(lambda *a: hairjax.bcsdf(*a)), compiler_options=opts
+        ),
     }
     compiled = {k: f.lower(PARAMS, wo, wi, h).compile() for k, f in programs.items()}
     best = {k: np.inf for k in compiled}
@@ -93,11 +99,15 @@ def cache_first_calls():
     out_rows = {}
     with tempfile.TemporaryDirectory() as cache:
         for label in ("empty cache", "cache from the first process"):
-            out = subprocess.run([sys.executable, "-c", _FIRST_CALL, cache], capture_output=True, text=True, check=True)
+            out = subprocess.run(
+                [sys.executable, "-c", _FIRST_CALL, cache], capture_output=True, text=True, check=True
+            )
             t_f, t_g = out.stdout.split()[-2:]
             print(f"  {label:<30} first chunked forward {t_f} s, first chunked_value_and_grad {t_g} s")
-            out_rows[label] = {"first_chunked_forward_s": float(t_f),
-                               "first_chunked_value_and_grad_s": float(t_g)}
+            out_rows[label] = {
+                "first_chunked_forward_s": float(t_f),
+                "first_chunked_value_and_grad_s": float(t_g),
+            }
     return out_rows
 
 
@@ -116,16 +126,25 @@ def faults(rounds):
     for ns, flt in rows:
         print(f"  {ns:6.2f} ns per pair, {flt:5d} minor page faults")
     ts = [r[0] for r in rows]
-    print(f"  fastest {min(ts):.2f}, median {np.median(ts):.2f} ns per pair; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
-    return {"pairs": n, "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
-            "calls": [{"ns_per_pair": ns, "minor_page_faults": flt} for ns, flt in rows]}
+    print(
+        f"  fastest {min(ts):.2f}, median {np.median(ts):.2f} ns per pair; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}"
+    )
+    return {
+        "pairs": n,
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+        "calls": [{"ns_per_pair": ns, "minor_page_faults": flt} for ns, flt in rows],
+    }
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the back-to-back timing (fastest kept)")
-    ap.add_argument("--fault-calls", type=int, default=15, help="chunked forward calls in the page-fault table")
-    ap.add_argument("--skip-cache", action="store_true", help="skip the two subprocesses of the cache measurement")
+    ap.add_argument(
+        "--fault-calls", type=int, default=15, help="chunked forward calls in the page-fault table"
+    )
+    ap.add_argument(
+        "--skip-cache", action="store_true", help="skip the two subprocesses of the cache measurement"
+    )
     args = ap.parse_args()
     print(f"hairjax {hairjax.__version__}, jax {jax.__version__}, {os.cpu_count()} CPU cores")
     record = {}

@@ -27,8 +27,11 @@ def pairs(n, seed=0):
         theta, phi = rng.uniform(-1.4, 1.4, size), rng.uniform(-np.pi, np.pi, size)
         return np.stack([np.sin(theta), np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], -1)
 
-    return (jnp.asarray(direction(n), jnp.float32), jnp.asarray(direction(n), jnp.float32),
-            jnp.asarray(rng.uniform(-1.0, 1.0, n), jnp.float32))
+    return (
+        jnp.asarray(direction(n), jnp.float32),
+        jnp.asarray(direction(n), jnp.float32),
+        jnp.asarray(rng.uniform(-1.0, 1.0, n), jnp.float32),
+    )
 
 
 def fastest(f, calls=3):
@@ -66,17 +69,27 @@ def main():
     far = jax.jit(hairjax.bcsdf_far)
 
     wo, wi, h = pairs(args.n)
-    t = compare({"circle": lambda: near(params, wo, wi, h, cross_section=circle),
-                 "ellipse": lambda: near(params, wo, wi, h, cross_section=ellipse)}, args.rounds)
+    t = compare(
+        {
+            "circle": lambda: near(params, wo, wi, h, cross_section=circle),
+            "ellipse": lambda: near(params, wo, wi, h, cross_section=ellipse),
+        },
+        args.rounds,
+    )
     print(f"near field, {args.n} pairs (ns per evaluation, median of {args.rounds} alternating rounds):")
     for k, v in t.items():
         print(f"  {k:8s} {1e9 * v / args.n:8.1f}")
     print(f"  ellipse / circle: {t['ellipse'] / t['circle']:.2f} (target <= 3)")
 
     wo, wi, _ = pairs(args.far_n, seed=1)
-    t = compare({"circle": lambda: far(params, wo, wi, cross_section=circle),
-                 "ellipse": lambda: far(params, wo, wi, cross_section=ellipse),
-                 "random": lambda: far(params, wo, wi, cross_section=random)}, args.rounds)
+    t = compare(
+        {
+            "circle": lambda: far(params, wo, wi, cross_section=circle),
+            "ellipse": lambda: far(params, wo, wi, cross_section=ellipse),
+            "random": lambda: far(params, wo, wi, cross_section=random),
+        },
+        args.rounds,
+    )
     print(f"far field, {args.far_n} pairs, 64 nodes (ns per evaluation):")
     for k, v in t.items():
         print(f"  {k:8s} {1e9 * v / args.far_n:10.1f}   ({v / t['circle']:.2f} x circle)")

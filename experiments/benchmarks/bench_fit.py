@@ -44,9 +44,16 @@ import hairjax  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _results  # noqa: E402
 
-TRUTH = hairjax.HairParams.from_degrees(eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5)
-START = {"eta": 1.55 * 1.1, "sigma_a": [0.545 * 0.9, 0.906 * 1.1, 1.781 * 0.9], "beta_m": 0.25 * 1.1,
-         "beta_n": 0.3 * 0.9, "alpha_deg": 2.5 * 1.1}
+TRUTH = hairjax.HairParams.from_degrees(
+    eta=1.55, sigma_a=(0.545, 0.906, 1.781), beta_m=0.25, beta_n=0.3, alpha_deg=2.5
+)
+START = {
+    "eta": 1.55 * 1.1,
+    "sigma_a": [0.545 * 0.9, 0.906 * 1.1, 1.781 * 0.9],
+    "beta_m": 0.25 * 1.1,
+    "beta_n": 0.3 * 0.9,
+    "alpha_deg": 2.5 * 1.1,
+}
 
 
 def geometry_for(n_samples):
@@ -71,13 +78,23 @@ def bench_shapes(sizes, repeats):
     fixed = hairjax.Ellipse(k**-0.5, k**0.5, math.radians(30.0))
     random = hairjax.Ellipse(k**-0.5, k**0.5, None, orientations=64)
     start = {**START, "aspect": 0.75, "rotation_deg": 33.0}
-    print(f"\n{'section':>8} {'samples':>8} {'order':>6} {'init':>6} {'cold s':>8} {'warm s':>8} {'steps':>6} "
-          f"{'eta':>8} {'aspect':>7} {'rot deg':>8} {'chi2/dof':>9}")
+    print(
+        f"\n{'section':>8} {'samples':>8} {'order':>6} {'init':>6} {'cold s':>8} {'warm s':>8} {'steps':>6} "
+        f"{'eta':>8} {'aspect':>7} {'rot deg':>8} {'chi2/dof':>9}"
+    )
     for n in sizes:
         g = geometry_for(n)
         for name, section in (("ellipse", fixed), ("random", random)):
-            data = hairjax.simulate(TRUTH, g, scale=2.0, noise_relative=0.01, aperture_deg=0.0, seed=1, order=1024,
-                                    cross_section=section)
+            data = hairjax.simulate(
+                TRUTH,
+                g,
+                scale=2.0,
+                noise_relative=0.01,
+                aperture_deg=0.0,
+                seed=1,
+                order=1024,
+                cross_section=section,
+            )
             random_start = {key: v for key, v in start.items() if key != "rotation_deg"}
             runs = [(64, None), (64, start), (256, start)] if name == "ellipse" else [(64, random_start)]
             for order, init in runs:
@@ -87,9 +104,12 @@ def bench_shapes(sizes, repeats):
                 t_cold = time.perf_counter() - t
                 r, t_warm = timed(lambda: hairjax.fit(data, init, **kw), repeats)
                 rot = float("nan") if r.rotation is None else math.degrees(r.rotation)
-                print(f"{name:>8} {data.num_samples:>8d} {order:>6d} {'none' if init is None else 'start':>6} {t_cold:>8.2f} "
-                      f"{t_warm:>8.3f} {r.steps:>6d} {float(r.params.eta):>8.4f} {r.aspect:>7.4f} {rot:>8.2f} "
-                      f"{r.chi2_per_dof:>9.3g}", flush=True)
+                print(
+                    f"{name:>8} {data.num_samples:>8d} {order:>6d} {'none' if init is None else 'start':>6} {t_cold:>8.2f} "
+                    f"{t_warm:>8.3f} {r.steps:>6d} {float(r.params.eta):>8.4f} {r.aspect:>7.4f} {rot:>8.2f} "
+                    f"{r.chi2_per_dof:>9.3g}",
+                    flush=True,
+                )
 
 
 def main():
@@ -100,8 +120,10 @@ def main():
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",") if s]
     print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
-    head = (f"{'samples':>8} {'cold s':>8} {'warm s':>8} {'start s':>8} {'scipyFD s':>10} {'scipyJAX s':>10} "
-            f"{'FD/hj':>7} {'JAX/hj':>7} {'nfev FD':>8} {'cost hj':>12} {'cost FD':>12} {'cost JAX':>12}")
+    head = (
+        f"{'samples':>8} {'cold s':>8} {'warm s':>8} {'start s':>8} {'scipyFD s':>10} {'scipyJAX s':>10} "
+        f"{'FD/hj':>7} {'JAX/hj':>7} {'nfev FD':>8} {'cost hj':>12} {'cost FD':>12} {'cost JAX':>12}"
+    )
     print(head)
     record = {"repeats": args.repeats, "sizes": []}
     for n in sizes:
@@ -115,25 +137,44 @@ def main():
         start_fit, t_start = timed(lambda: hairjax.fit(data, START, starts=1), args.repeats)
         obj = hairjax.fit_objective(data, START, starts=1)
         obj.residual(obj.z0), obj.jacobian(obj.z0)  # compile both
-        fd, t_fd = timed(lambda: scipy.optimize.least_squares(obj.residual, obj.z0, jac="2-point", method="trf"),
-                         max(1, args.repeats // 2))
-        jx, t_jx = timed(lambda: scipy.optimize.least_squares(obj.residual, obj.z0, jac=obj.jacobian, method="trf"),
-                         max(1, args.repeats // 2))
-        print(f"{data.num_samples:>8d} {t_cold:>8.2f} {t_warm:>8.3f} {t_start:>8.3f} {t_fd:>10.3f} {t_jx:>10.3f} "
-              f"{t_fd / t_start:>7.1f} {t_jx / t_start:>7.1f} {fd.nfev:>8d} {start_fit.cost:>12.6f} {fd.cost:>12.6f} "
-              f"{jx.cost:>12.6f}", flush=True)
-        record["sizes"].append({
-            "samples": data.num_samples, "cold_s": t_cold, "warm_s": t_warm, "from_start_s": t_start,
-            "scipy_fd_s": t_fd, "scipy_jax_jacobian_s": t_jx, "scipy_fd_nfev": fd.nfev,
-            "cost_hairjax": start_fit.cost, "cost_scipy_fd": fd.cost, "cost_scipy_jax": jx.cost,
-            "cost_no_init": warm.cost})
+        fd, t_fd = timed(
+            lambda: scipy.optimize.least_squares(obj.residual, obj.z0, jac="2-point", method="trf"),
+            max(1, args.repeats // 2),
+        )
+        jx, t_jx = timed(
+            lambda: scipy.optimize.least_squares(obj.residual, obj.z0, jac=obj.jacobian, method="trf"),
+            max(1, args.repeats // 2),
+        )
+        print(
+            f"{data.num_samples:>8d} {t_cold:>8.2f} {t_warm:>8.3f} {t_start:>8.3f} {t_fd:>10.3f} {t_jx:>10.3f} "
+            f"{t_fd / t_start:>7.1f} {t_jx / t_start:>7.1f} {fd.nfev:>8d} {start_fit.cost:>12.6f} {fd.cost:>12.6f} "
+            f"{jx.cost:>12.6f}",
+            flush=True,
+        )
+        record["sizes"].append(
+            {
+                "samples": data.num_samples,
+                "cold_s": t_cold,
+                "warm_s": t_warm,
+                "from_start_s": t_start,
+                "scipy_fd_s": t_fd,
+                "scipy_jax_jacobian_s": t_jx,
+                "scipy_fd_nfev": fd.nfev,
+                "cost_hairjax": start_fit.cost,
+                "cost_scipy_fd": fd.cost,
+                "cost_scipy_jax": jx.cost,
+                "cost_no_init": warm.cost,
+            }
+        )
         for name, c in (("scipy FD", fd.cost), ("scipy JAX", jx.cost)):
             if not math.isclose(c, start_fit.cost, rel_tol=1e-6, abs_tol=1e-6):
                 print(f"    note: {name} ended at cost {c:.9g}, hairjax at {start_fit.cost:.9g}")
         if abs(warm.cost - start_fit.cost) > 1e-6 * start_fit.cost:
             print(f"    note: no-init fit cost {warm.cost:.9g} vs from-start {start_fit.cost:.9g}")
-    print("\ncold: first hairjax.fit call in the process (tracing + compilation + run); warm: median of "
-          f"{args.repeats}; start: from the same start as scipy, starts=1; ratios are scipy time / 'start' time.")
+    print(
+        "\ncold: first hairjax.fit call in the process (tracing + compilation + run); warm: median of "
+        f"{args.repeats}; start: from the same start as scipy, starts=1; ratios are scipy time / 'start' time."
+    )
     if args.shapes:
         bench_shapes([int(s) for s in args.shapes.split(",")], args.repeats)
     _results.write(__file__, record)

@@ -53,7 +53,10 @@ chunks = [int(c) for c in argv if c != "--xla-defaults"] or [1 << 14, 1 << 16, 1
 record = {"pairs": N, "compiler_options": options, "ns_per_pair_by_chunk": {}}
 
 for c in chunks:
-    parts = [(jnp.asarray(wo[i:i+c]), jnp.asarray(wi[i:i+c]), jnp.asarray(h[i:i+c])) for i in range(0, N, c)]
+    parts = [
+        (jnp.asarray(wo[i : i + c]), jnp.asarray(wi[i : i + c]), jnp.asarray(h[i : i + c]))
+        for i in range(0, N, c)
+    ]
     for f in fns.values():
         jax.block_until_ready(f(p, *parts[0]))  # compile
     best = {k: np.inf for k in fns}
@@ -62,8 +65,12 @@ for c in chunks:
             t = time.perf_counter()
             jax.block_until_ready([f(p, *q) for q in parts])
             best[name] = min(best[name], (time.perf_counter() - t) / N * 1e9)
-    print(f"chunk {c:8d}: " + "  ".join(f"{k} {v:6.1f}" for k, v in best.items()) +
-          f"  | auto/fwd {best['auto']/best['fwd']:.2f} closed/fwd {best['closed']/best['fwd']:.2f} fused/fwd {best['fused']/best['fwd']:.2f}", flush=True)
+    print(
+        f"chunk {c:8d}: "
+        + "  ".join(f"{k} {v:6.1f}" for k, v in best.items())
+        + f"  | auto/fwd {best['auto'] / best['fwd']:.2f} closed/fwd {best['closed'] / best['fwd']:.2f} fused/fwd {best['fused'] / best['fwd']:.2f}",
+        flush=True,
+    )
     record["ns_per_pair_by_chunk"][c] = best
 
 _results.write(__file__, record)

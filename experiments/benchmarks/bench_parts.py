@@ -126,12 +126,25 @@ def memory_traffic(p, wo, wi, h):
     print(f"  fusions over per-pair arrays     {fusions:5d}")
     print(f"  array accesses per pair          {writes + reads:5d}  ({writes} written, {reads} read)")
     print(f"  one array access (streaming)     {lo:7.3f}-{hi:.3f} ns per element")
-    print(f"  => traffic alone                 {(writes + reads) * lo:7.1f}-{(writes + reads) * hi:.1f} ns per pair")
-    print(f"  forward, measured                {call / n * 1e9:7.1f} ns per pair ({call * 1e3:.2f} ms per call)")
-    print(f"  of which a call's fixed cost     {fixed / n * 1e9:7.1f} ns per pair ({fixed * 1e6:.0f} us per call, 256 pairs)")
-    return {"pairs_per_call": n, "compiler_options": options, "fusions": fusions, "writes_per_pair": writes,
-            "reads_per_pair": reads, "ns_per_access": [lo, hi], "forward_ns_per_pair": call / n * 1e9,
-            "fixed_cost_us_per_call_256_pairs": fixed * 1e6}
+    print(
+        f"  => traffic alone                 {(writes + reads) * lo:7.1f}-{(writes + reads) * hi:.1f} ns per pair"
+    )
+    print(
+        f"  forward, measured                {call / n * 1e9:7.1f} ns per pair ({call * 1e3:.2f} ms per call)"
+    )
+    print(
+        f"  of which a call's fixed cost     {fixed / n * 1e9:7.1f} ns per pair ({fixed * 1e6:.0f} us per call, 256 pairs)"
+    )
+    return {
+        "pairs_per_call": n,
+        "compiler_options": options,
+        "fusions": fusions,
+        "writes_per_pair": writes,
+        "reads_per_pair": reads,
+        "ns_per_access": [lo, hi],
+        "forward_ns_per_pair": call / n * 1e9,
+        "fixed_cost_us_per_call_256_pairs": fixed * 1e6,
+    }
 
 
 def unit(rng):
@@ -170,8 +183,13 @@ def main():
     record = {"elementwise_ns": {}, "kernel_ns": {}, "ablation_ns": {}, "arrays": {}}
     print("elementwise, ns per element (float32):")
     for name, fn, args in (
-        ("exp", jnp.exp, (x,)), ("log", jnp.log, (x,)), ("sqrt", jnp.sqrt, (x,)), ("tanh", jnp.tanh, (x,)),
-        ("i0e", i0e, (x,)), ("sin (libm)", jnp.sin, (x,)), ("jnp.arctan2 (libm)", jnp.arctan2, (y, x)),
+        ("exp", jnp.exp, (x,)),
+        ("log", jnp.log, (x,)),
+        ("sqrt", jnp.sqrt, (x,)),
+        ("tanh", jnp.tanh, (x,)),
+        ("i0e", i0e, (x,)),
+        ("sin (libm)", jnp.sin, (x,)),
+        ("jnp.arctan2 (libm)", jnp.arctan2, (y, x)),
         ("hairjax atan2 (polynomial)", atan2, (y, x)),
     ):
         record["elementwise_ns"][name] = timed(fn, *args)
@@ -182,14 +200,16 @@ def main():
     p3 = hairjax.HairParams(f32(1.55), jnp.asarray([0.2, 0.5, 1.0], f32), f32(0.3), f32(0.3), f32(0.035))
     p1 = hairjax.HairParams(f32(1.55), jnp.asarray([0.5], f32), f32(0.3), f32(0.3), f32(0.035))
     print("near-field kernel, ns per evaluation (float32):")
-    for name, fn, p in (("bcsdf, 3 channels (validated)", hairjax.bcsdf, p3),
-                        ("kernel, 3 channels (unvalidated)", kernel_unchecked, p3),
-                        ("kernel, 1 channel (unvalidated)", kernel_unchecked, p1)):
+    for name, fn, p in (
+        ("bcsdf, 3 channels (validated)", hairjax.bcsdf, p3),
+        ("kernel, 3 channels (unvalidated)", kernel_unchecked, p3),
+        ("kernel, 1 channel (unvalidated)", kernel_unchecked, p1),
+    ):
         record["kernel_ns"][name] = timed(fn, p, wo, wi, h)
         print(f"  {name:33s} {record['kernel_ns'][name]:7.1f}")
     # Ablation in cache (2^16 pairs, 16 calls): what each part of the kernel costs.
     m = 1 << 16
-    parts = [(wo[i:i + m], wi[i:i + m], h[i:i + m]) for i in range(0, N - m + 1, m)]
+    parts = [(wo[i : i + m], wi[i : i + m], h[i : i + m]) for i in range(0, N - m + 1, m)]
     print(f"ablation, ns per evaluation in calls of {m} pairs (float32, 3 channels, unvalidated):")
     for drop in ((), ("M",), ("N",), ("geometry",), ("M", "N", "geometry")):
         f = jax.jit(lambda p, a, b, c, drop=drop: kernel_unchecked(p, a, b, c, drop))
@@ -207,8 +227,12 @@ def main():
     grad = jax.grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c).sum())
     closed = jax.grad(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c, gradient="closed").sum())
     print("N-element arrays in XLA's optimised program (bcsdf, float32, docs/performance.md):")
-    for name, fn in (("forward", hairjax.bcsdf), ("gradient w.r.t. all parameters", grad),
-                     ("  the same, gradient='closed'", closed), ("  bcsdf_value_and_grad", hairjax.bcsdf_value_and_grad)):
+    for name, fn in (
+        ("forward", hairjax.bcsdf),
+        ("gradient w.r.t. all parameters", grad),
+        ("  the same, gradient='closed'", closed),
+        ("  bcsdf_value_and_grad", hairjax.bcsdf_value_and_grad),
+    ):
         record["arrays"][name.strip()] = materialised_arrays(fn, p3, wo, wi, h)
         print(f"  {name:32s} {record['arrays'][name.strip()]:5d}")
     record["memory_traffic"] = memory_traffic(p3, wo, wi, h)

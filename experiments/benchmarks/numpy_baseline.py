@@ -32,7 +32,11 @@ def _i0_series(x, terms=11):
 def _log_i0(x):
     big = x > 12.0
     xb = np.where(big, x, 13.0)
-    return np.where(big, xb + 0.5 * (np.log(1.0 / (2.0 * PI * xb)) + 1.0 / (8.0 * xb)), np.log(_i0_series(np.where(big, 0.0, x))))
+    return np.where(
+        big,
+        xb + 0.5 * (np.log(1.0 / (2.0 * PI * xb)) + 1.0 / (8.0 * xb)),
+        np.log(_i0_series(np.where(big, 0.0, x))),
+    )
 
 
 def _mp(sin_i, cos_i, sin_o, cos_o, v, bessel):
@@ -126,5 +130,7 @@ def hair_eval_grad_fd(wi, wo, *, eta, sigma_a, beta_m, beta_n, alpha_deg, bessel
                 g.append((hair_eval(wi, wo, bessel=bessel, **{**kw, "sigma_a": sa}).sum() - f0) / step)
             grads[name] = np.array(g)
         else:
-            grads[name] = (hair_eval(wi, wo, bessel=bessel, **{**kw, name: kw[name] + step}).sum() - f0) / step
+            grads[name] = (
+                hair_eval(wi, wo, bessel=bessel, **{**kw, name: kw[name] + step}).sum() - f0
+            ) / step
     return grads

@@ -60,12 +60,19 @@ def _check_init_values(start):
         raise ValueError("; ".join(problems))
 
 
-def _check_options(solver, loss, loss_scale, order, p_max, longitudinal, detector, starts, max_steps, rtol, atol):
+def _check_options(
+    solver, loss, loss_scale, order, p_max, longitudinal, detector, starts, max_steps, rtol, atol
+):
     choice_option("solver", solver, SOLVERS)
     choice_option("loss", loss, LOSSES)
     if not (isinstance(loss_scale, (int, float)) and loss_scale > 0 and math.isfinite(loss_scale)):
         raise ValueError(f"loss_scale must be a finite number > 0, got {loss_scale!r}")
-    for name, v, lo in (("order", order, 2), ("p_max", p_max, 1), ("starts", starts, 1), ("max_steps", max_steps, 1)):
+    for name, v, lo in (
+        ("order", order, 2),
+        ("p_max", p_max, 1),
+        ("starts", starts, 1),
+        ("max_steps", max_steps, 1),
+    ):
         int_option(name, v, lo)
     choice_option("longitudinal", longitudinal, LONGITUDINAL)
     choice_option("detector", detector, DETECTORS)
@@ -83,19 +90,48 @@ def orientations_for(order):
 def _check_section(problem: FitProblem, cross_section):
     choice_option("cross_section", cross_section, SECTIONS)
     if cross_section == "ellipse" and not problem.by_azimuth:
-        raise ValueError("cross_section='ellipse' needs rows keyed by the detector's azimuth: build the problem with "
-                         "fit_problem(data, cross_section='ellipse')")
+        raise ValueError(
+            "cross_section='ellipse' needs rows keyed by the detector's azimuth: build the problem with "
+            "fit_problem(data, cross_section='ellipse')"
+        )
 
 
-def _prepare(problem_channels, dtype, init, *, free, solver, loss, loss_scale, absorption, wavelengths, order, p_max,
-             longitudinal, detector, starts, screen_samples, screen_order, max_steps, rtol, atol, cross_section):
-    _check_options(solver, loss, loss_scale, order, p_max, longitudinal, detector, starts, max_steps, rtol, atol)
+def _prepare(
+    problem_channels,
+    dtype,
+    init,
+    *,
+    free,
+    solver,
+    loss,
+    loss_scale,
+    absorption,
+    wavelengths,
+    order,
+    p_max,
+    longitudinal,
+    detector,
+    starts,
+    screen_samples,
+    screen_order,
+    max_steps,
+    rtol,
+    atol,
+    cross_section,
+):
+    _check_options(
+        solver, loss, loss_scale, order, p_max, longitudinal, detector, starts, max_steps, rtol, atol
+    )
     c = len(problem_channels)
     choice_option("cross_section", cross_section, SECTIONS)
     names = parameter_names(absorption, cross_section)
-    spec = parameter_vector(c, free=names if free is None else free, absorption=absorption,
-                            wavelengths=None if wavelengths is None else tuple(float(w) for w in wavelengths),
-                            section=cross_section)
+    spec = parameter_vector(
+        c,
+        free=names if free is None else free,
+        absorption=absorption,
+        wavelengths=None if wavelengths is None else tuple(float(w) for w in wavelengths),
+        section=cross_section,
+    )
     start = _parse_init(init, spec)
     _check_init_values(start)
     if "sigma_a" in start and absorption == "sigma_a" and np.size(start["sigma_a"]) not in (1, c):
@@ -104,24 +140,56 @@ def _prepare(problem_channels, dtype, init, *, free, solver, loss, loss_scale, a
         if name not in spec.free and name not in start and name not in ("scale", "rotation"):
             raise ValueError(f"parameter {name!r} is fixed (not in free) but init gives no value for it")
     use_init = init is not None
-    default = {"eta": 1.55, "sigma_a": np.full(c, 0.5), "beta_m": 0.3, "beta_n": 0.3, "alpha": math.radians(2.0),
-               "scale": 1.0, "eumelanin": 1.3, "pheomelanin": 0.1, "aspect": 1.0, "rotation": 0.0}
+    default = {
+        "eta": 1.55,
+        "sigma_a": np.full(c, 0.5),
+        "beta_m": 0.3,
+        "beta_n": 0.3,
+        "alpha": math.radians(2.0),
+        "scale": 1.0,
+        "eumelanin": 1.3,
+        "pheomelanin": 0.1,
+        "aspect": 1.0,
+        "rotation": 0.0,
+    }
     unused = sorted(set(start) & {"aspect", "rotation"} - set(SHAPE_PARAMETERS[cross_section]))
     if unused:
-        raise ValueError(f"init gives {', '.join(unused)}, which cross_section={cross_section!r} does not have")
+        raise ValueError(
+            f"init gives {', '.join(unused)}, which cross_section={cross_section!r} does not have"
+        )
     full = {**default, **start}
     z_start = spec.from_physical(full, dtype)
     init_scale = "scale" in spec.free and "scale" not in start
     n_screen = starts - (1 if use_init else 0)
-    opts = ModelOptions(order, p_max, longitudinal, detector, loss, float(loss_scale), cross_section,
-                        orientations_for(order))
+    opts = ModelOptions(
+        order, p_max, longitudinal, detector, loss, float(loss_scale), cross_section, orientations_for(order)
+    )
     screen_order = min(order, screen_order)
-    screen_opts = ModelOptions(screen_order, p_max, longitudinal, detector, loss, float(loss_scale), cross_section,
-                               orientations_for(screen_order))
+    screen_opts = ModelOptions(
+        screen_order,
+        p_max,
+        longitudinal,
+        detector,
+        loss,
+        float(loss_scale),
+        cross_section,
+        orientations_for(screen_order),
+    )
     if rtol is None:
         rtol = 1e-5 if cross_section == "circle" else 1e-6
-    cfg = FitSettings(spec, opts, screen_opts, solver, float(rtol), float(atol), max_steps, use_init, init_scale, n_screen,
-                  int(screen_samples))
+    cfg = FitSettings(
+        spec,
+        opts,
+        screen_opts,
+        solver,
+        float(rtol),
+        float(atol),
+        max_steps,
+        use_init,
+        init_scale,
+        n_screen,
+        int(screen_samples),
+    )
     return cfg, z_start
 
 
@@ -191,14 +259,33 @@ def fit(
     """
     t0 = time.perf_counter()
     choice_option("cross_section", cross_section, SECTIONS)
-    problem = (data if isinstance(data, FitProblem)
-               else fit_problem(data, aperture_deg=aperture_deg, cross_section=cross_section))
+    problem = (
+        data
+        if isinstance(data, FitProblem)
+        else fit_problem(data, aperture_deg=aperture_deg, cross_section=cross_section)
+    )
     _check_section(problem, cross_section)
     cfg, z_start = _prepare(
-        problem.channels, problem.value.dtype, init, free=free, solver=solver, loss=loss, loss_scale=loss_scale,
-        absorption=absorption, wavelengths=wavelengths, order=order, p_max=p_max, longitudinal=longitudinal,
-        detector=detector, starts=starts, screen_samples=screen_samples, screen_order=screen_order,
-        max_steps=max_steps, rtol=rtol, atol=atol, cross_section=cross_section,
+        problem.channels,
+        problem.value.dtype,
+        init,
+        free=free,
+        solver=solver,
+        loss=loss,
+        loss_scale=loss_scale,
+        absorption=absorption,
+        wavelengths=wavelengths,
+        order=order,
+        p_max=p_max,
+        longitudinal=longitudinal,
+        detector=detector,
+        starts=starts,
+        screen_samples=screen_samples,
+        screen_order=screen_order,
+        max_steps=max_steps,
+        rtol=rtol,
+        atol=atol,
+        cross_section=cross_section,
     )
     core = fit_core_jit(problem, z_start, cfg)
     core = jax.device_get(core)
@@ -210,7 +297,8 @@ def fit(
 # fit's options and their defaults, read from its signature (so the batch and objective
 # entry points cannot drift from it); aperture_deg belongs to the problem, not the fit.
 _FIT_DEFAULTS = {
-    name: p.default for name, p in inspect.signature(fit).parameters.items()
+    name: p.default
+    for name, p in inspect.signature(fit).parameters.items()
     if p.kind is inspect.Parameter.KEYWORD_ONLY and name != "aperture_deg"
 }
 
@@ -244,12 +332,16 @@ def fit_batch(datasets, init=None, *, devices=None, **kwargs):
     row_length = first.value.shape[1]
     layouts = [row_layout(row_keys(d, first.by_azimuth), row_length=row_length)[0].shape[0] for d in datasets]
     rows = max(layouts)
-    problems = [fit_problem(d, aperture_deg=aperture_deg, row_length=row_length, rows=rows, cross_section=section)
-                for d in datasets]
+    problems = [
+        fit_problem(d, aperture_deg=aperture_deg, row_length=row_length, rows=rows, cross_section=section)
+        for d in datasets
+    ]
     for k, p in enumerate(problems):
         if p.num_samples != first.num_samples:
-            raise ValueError(f"datasets[{k}] has {p.num_samples} samples, datasets[0] {first.num_samples}: "
-                             "batches need equal shapes")
+            raise ValueError(
+                f"datasets[{k}] has {p.num_samples} samples, datasets[0] {first.num_samples}: "
+                "batches need equal shapes"
+            )
     batch = stack_problems(problems)
     cfg, z_start = _prepare(first.channels, first.value.dtype, init, **opts)
     devices = jax.devices() if devices is None else list(devices)
@@ -268,7 +360,9 @@ def fit_batch(datasets, init=None, *, devices=None, **kwargs):
     out = []
     for k in range(n):
         ck = jax.tree.map(lambda x: x[k], core)
-        out.append(result_from_core(ck, cfg.spec, cfg, first.channels, first.sigma_given, n_readings, seconds))
+        out.append(
+            result_from_core(ck, cfg.spec, cfg, first.channels, first.sigma_given, n_readings, seconds)
+        )
     return out
 
 
@@ -303,8 +397,19 @@ def _fit_solve_jit(problem, z_start, cfg):
         scale = jax.lax.stop_gradient(linear_scale(problem, z0, spec, cfg.opts))
         z0 = z0.at[spec.groups["scale"][0]].set(jnp.log(scale))
     free_idx = np.asarray(spec.free_index)
-    outcome = solve(problem, z0[free_idx], z_start, spec, cfg.opts, cfg.solver, cfg.rtol, cfg.atol, cfg.max_steps,
-                    optx.ImplicitAdjoint(), curvature=100.0)
+    outcome = solve(
+        problem,
+        z0[free_idx],
+        z_start,
+        spec,
+        cfg.opts,
+        cfg.solver,
+        cfg.rtol,
+        cfg.atol,
+        cfg.max_steps,
+        optx.ImplicitAdjoint(),
+        curvature=100.0,
+    )
     out = spec.to_physical(full_z(outcome.z_free, z_start, spec))
     out["steps"], out["result"] = outcome.steps, outcome.result
     return out
@@ -369,8 +474,11 @@ def fit_objective(data, init=None, **kwargs) -> FitObjective:
         raise TypeError(f"fit_objective got unexpected options {sorted(unknown)}")
     opts = {**_FIT_DEFAULTS, **kwargs}
     choice_option("cross_section", opts["cross_section"], SECTIONS)
-    problem = (data if isinstance(data, FitProblem)
-               else fit_problem(data, aperture_deg=aperture_deg, cross_section=opts["cross_section"]))
+    problem = (
+        data
+        if isinstance(data, FitProblem)
+        else fit_problem(data, aperture_deg=aperture_deg, cross_section=opts["cross_section"])
+    )
     _check_section(problem, opts["cross_section"])
     cfg, z_start = _prepare(problem.channels, problem.value.dtype, init, **opts)
     return FitObjective(problem, cfg, z_start)

@@ -78,8 +78,9 @@ def fit_core(problem: FitProblem, z_start, cfg: FitSettings) -> CoreOutcome:
         starts.append(z0[None])
     screen_cost = jnp.zeros((0,), dtype)
     if cfg.n_screen > 0:
-        z, screen_cost = screened_starts(problem, z_start, spec, cfg.screen_opts, n_screen=cfg.n_screen,
-                                         screen_samples=cfg.screen_samples)
+        z, screen_cost = screened_starts(
+            problem, z_start, spec, cfg.screen_opts, n_screen=cfg.n_screen, screen_samples=cfg.screen_samples
+        )
         starts.append(z)
     z_starts = jnp.concatenate(starts, axis=0)
     free_idx = np.asarray(spec.free_index)
@@ -88,25 +89,67 @@ def fit_core(problem: FitProblem, z_start, cfg: FitSettings) -> CoreOutcome:
     # on all the data.
     sub = subsample(problem, cfg.screen_samples)
     s_opts = cfg.screen_opts
+
     # Stage 1 only has to reach the basin: 100x looser tolerances (stage 2 converges fully).
-    one = lambda z0: solve(sub, z0[free_idx], z_start, spec, s_opts, cfg.solver, 100 * cfg.rtol, 100 * cfg.atol,  # noqa: E731
-                           cfg.max_steps, adj)
+    def one(z0):
+        return solve(
+            sub,
+            z0[free_idx],
+            z_start,
+            spec,
+            s_opts,
+            cfg.solver,
+            100 * cfg.rtol,
+            100 * cfg.atol,  # noqa: E731
+            cfg.max_steps,
+            adj,
+        )
+
     # lax.map, not vmap: the starts run one by one (docs/performance.md, Performance
     # invariants: "fit starts in lax.map").
     stage1 = jax.lax.map(one, z_starts)
     best1 = jnp.argmin(jnp.where(jnp.isfinite(stage1.cost), stage1.cost, jnp.inf))
-    final = solve(problem, stage1.z_free[best1], z_start, spec, cfg.opts, cfg.solver, cfg.rtol, cfg.atol,
-                  cfg.max_steps, adj, with_jacobian=True, curvature=100.0)
-    jtj, jtr, chi2, r_plain, phys_jac, phys, model = diagnostics(problem, final.z_free, z_start, spec, cfg.opts,
-                                                                 final.residual, final.jacobian)
+    final = solve(
+        problem,
+        stage1.z_free[best1],
+        z_start,
+        spec,
+        cfg.opts,
+        cfg.solver,
+        cfg.rtol,
+        cfg.atol,
+        cfg.max_steps,
+        adj,
+        with_jacobian=True,
+        curvature=100.0,
+    )
+    jtj, jtr, chi2, r_plain, phys_jac, phys, model = diagnostics(
+        problem, final.z_free, z_start, spec, cfg.opts, final.residual, final.jacobian
+    )
     z_full = full_z(final.z_free, z_start, spec)
-    q_chi2 = jnp.zeros((), dtype) if spec.section == "circle" else quadrature_chi2(problem, z_full, spec, cfg.opts)
+    q_chi2 = (
+        jnp.zeros((), dtype) if spec.section == "circle" else quadrature_chi2(problem, z_full, spec, cfg.opts)
+    )
     return CoreOutcome(
-        z_free=final.z_free, z_full=z_full, steps=final.steps, result=final.result,
-        cost=final.cost, jtj=jtj, jtr=jtr, chi2=chi2, residual=problem.to_samples(r_plain),
-        model=problem.to_samples(model), phys_jac=phys_jac, phys=phys, start_costs=stage1.cost,
-        start_values=stage1.z_free, start_results=stage1.result, start_steps=stage1.steps, screen_cost=screen_cost,
-        sub_readings=jnp.sum(sub.weight > 0), quadrature_chi2=q_chi2,
+        z_free=final.z_free,
+        z_full=z_full,
+        steps=final.steps,
+        result=final.result,
+        cost=final.cost,
+        jtj=jtj,
+        jtr=jtr,
+        chi2=chi2,
+        residual=problem.to_samples(r_plain),
+        model=problem.to_samples(model),
+        phys_jac=phys_jac,
+        phys=phys,
+        start_costs=stage1.cost,
+        start_values=stage1.z_free,
+        start_results=stage1.result,
+        start_steps=stage1.steps,
+        screen_cost=screen_cost,
+        sub_readings=jnp.sum(sub.weight > 0),
+        quadrature_chi2=q_chi2,
     )
 
 

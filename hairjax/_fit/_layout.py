@@ -124,7 +124,7 @@ def row_layout(keys, *, row_length=None, rows=None):
     for k in range(uniq.shape[0]):
         members = np.nonzero(inv == k)[0]
         for start in range(0, members.size, m):
-            chunk = members[start:start + m]
+            chunk = members[start : start + m]
             pad = m - chunk.size
             index_rows.append(np.concatenate([chunk, np.full(pad, chunk[0])]))
             mask_rows.append(np.concatenate([np.ones(chunk.size, bool), np.zeros(pad, bool)]))
@@ -160,13 +160,21 @@ def _geometry(index, wo, wi, rotation, dtype):
     row0 = index[:, 0]
     psi = phi_o[row0] - rotation[row0]
     return RowGeometry(
-        jnp.asarray(sin_o[row0], dtype), jnp.asarray(cos_o[row0], dtype), jnp.asarray(np.cos(psi), dtype),
-        jnp.asarray(np.sin(psi), dtype), take(sin_o), take(cos_o), take(sin_i), take(cos_i), take(phi_i - phi_o),
+        jnp.asarray(sin_o[row0], dtype),
+        jnp.asarray(cos_o[row0], dtype),
+        jnp.asarray(np.cos(psi), dtype),
+        jnp.asarray(np.sin(psi), dtype),
+        take(sin_o),
+        take(cos_o),
+        take(sin_i),
+        take(cos_i),
+        take(phi_i - phi_o),
     )
 
 
-def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=None,
-                cross_section="circle") -> FitProblem:
+def fit_problem(
+    data: Measurements, *, aperture_deg=0.0, row_length=None, rows=None, cross_section="circle"
+) -> FitProblem:
     """Lay out ``data`` for :func:`fit` / :func:`fit_solve` (NumPy; the geometry must be concrete).
 
     ``aperture_deg``: angular radius of the detector aperture to model
@@ -220,8 +228,14 @@ def fit_problem(data: Measurements, *, aperture_deg=0.0, row_length=None, rows=N
     flat_index, flat_mask = index.reshape(-1), mask.reshape(-1)
     flat_pos[flat_index[flat_mask]] = np.nonzero(flat_mask)[0]
     return FitProblem(
-        geometry, jnp.asarray(value_np[index], dtype), jnp.asarray(weight, dtype), jnp.asarray(flat_pos), stencil,
-        tuple(data.channels), data.sigma is not None, by_azimuth,
+        geometry,
+        jnp.asarray(value_np[index], dtype),
+        jnp.asarray(weight, dtype),
+        jnp.asarray(flat_pos),
+        stencil,
+        tuple(data.channels),
+        data.sigma is not None,
+        by_azimuth,
     )
 
 
@@ -229,20 +243,32 @@ def stack_problems(problems):
     """Stack FitProblems of identical layout along a leading fiber axis (for vmap)."""
     first = problems[0]
     for k, p in enumerate(problems[1:], 1):
-        if (p.value.shape != first.value.shape or p.channels != first.channels or p.sigma_given != first.sigma_given
-                or p.by_azimuth != first.by_azimuth):
-            raise ValueError(f"problems[{k}] has layout {p.value.shape}, channels {p.channels}; "
-                             f"problems[0] {first.value.shape}, {first.channels}")
+        if (
+            p.value.shape != first.value.shape
+            or p.channels != first.channels
+            or p.sigma_given != first.sigma_given
+            or p.by_azimuth != first.by_azimuth
+        ):
+            raise ValueError(
+                f"problems[{k}] has layout {p.value.shape}, channels {p.channels}; "
+                f"problems[0] {first.value.shape}, {first.channels}"
+            )
     return jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
+
 
 def _slice_geometry(g, cols=None, rows=None, lead=0):
     """A RowGeometry restricted to some columns (samples within rows) or rows; ``lead`` leading axes."""
     pre = (slice(None),) * lead
     per_row = lambda x: x[pre + (rows,)] if rows is not None else x  # noqa: E731
     every = slice(None)
-    per_sample = lambda x: x[pre + ((rows if rows is not None else every), (cols if cols is not None else every))]  # noqa: E731
-    return RowGeometry(*(per_row(x) for x in (g.sin_o_row, g.cos_o_row, g.cos_psi_row, g.sin_psi_row)),
-                       *(per_sample(x) for x in (g.sin_o, g.cos_o, g.sin_i, g.cos_i, g.phi)))
+
+    def per_sample(x):
+        return x[pre + ((rows if rows is not None else every), (cols if cols is not None else every))]  # noqa: E731
+
+    return RowGeometry(
+        *(per_row(x) for x in (g.sin_o_row, g.cos_o_row, g.cos_psi_row, g.sin_psi_row)),
+        *(per_sample(x) for x in (g.sin_o, g.cos_o, g.sin_i, g.cos_i, g.phi)),
+    )
 
 
 def subsample(problem: FitProblem, max_samples):
@@ -258,5 +284,13 @@ def subsample(problem: FitProblem, max_samples):
         cols, rows = None, slice(None, None, -(-r // max(max_samples // m, 1)))
         sl = (rows,)
     stencil = None if problem.stencil is None else _slice_geometry(problem.stencil, cols, rows, lead=1)
-    return FitProblem(_slice_geometry(problem.geometry, cols, rows), problem.value[sl], problem.weight[sl],
-                      problem.index, stencil, problem.channels, problem.sigma_given, problem.by_azimuth)
+    return FitProblem(
+        _slice_geometry(problem.geometry, cols, rows),
+        problem.value[sl],
+        problem.weight[sl],
+        problem.index,
+        stencil,
+        problem.channels,
+        problem.sigma_given,
+        problem.by_azimuth,
+    )

@@ -33,6 +33,7 @@ from ._layout import RowGeometry
 def _merge_orientations(paths: NodePaths, weight):
     """The random orientation's node paths (leading axis J of orientations, weights (J, ...))
     as one set of J K nodes per row: the far field is linear in the weighted attenuations."""
+
     def nodes(x):  # (J, R, K, ...) -> (R, J K, ...)
         x = jnp.moveaxis(x, 0, 1)
         return x.reshape(x.shape[:1] + (-1,) + x.shape[3:])
@@ -63,45 +64,137 @@ def _paths(eta, sigma_a, shape, g: RowGeometry, *, order, p_max, section, orient
     return _merge_orientations(paths, weight)
 
 
-def azimuthal_rows(eta, sigma_a, beta_n, g: RowGeometry, *, order, p_max, detector, shape=(), section="circle",
-                   orientations_=ORIENTATIONS):
+def azimuthal_rows(
+    eta,
+    sigma_a,
+    beta_n,
+    g: RowGeometry,
+    *,
+    order,
+    p_max,
+    detector,
+    shape=(),
+    section="circle",
+    orientations_=ORIENTATIONS,
+):
     """[(1/2) int A_p(h) D(phi - Phi(p, h)) dh] per lobe, (R, M, C), plus the residual (R, 1, C)."""
-    paths = _paths(eta, sigma_a, shape, g, order=order, p_max=p_max, section=section, orientations_=orientations_)
+    paths = _paths(
+        eta, sigma_a, shape, g, order=order, p_max=p_max, section=section, orientations_=orientations_
+    )
     return convolve(paths, g.phi, azimuthal_scale(beta_n), detector=detector)
 
 
 def longitudinal_rows(beta_m, alpha, g: RowGeometry, *, p_max, longitudinal):
     """[M_p] per sample, (R, M), the residual lobe's last."""
-    return longitudinal_terms(beta_m, alpha, g.sin_o, g.cos_o, g.sin_i, g.cos_i, p_max=p_max, longitudinal=longitudinal)
+    return longitudinal_terms(
+        beta_m, alpha, g.sin_o, g.cos_o, g.sin_i, g.cos_i, p_max=p_max, longitudinal=longitudinal
+    )
 
 
-def _far_field_rows_plain(eta, sigma_a, beta_m, beta_n, alpha, g, order, p_max, longitudinal, detector, shape=(),
-                          section="circle", orientations_=ORIENTATIONS):
-    an = azimuthal_rows(eta, sigma_a, beta_n, g, order=order, p_max=p_max, detector=detector, shape=shape,
-                        section=section, orientations_=orientations_)
+def _far_field_rows_plain(
+    eta,
+    sigma_a,
+    beta_m,
+    beta_n,
+    alpha,
+    g,
+    order,
+    p_max,
+    longitudinal,
+    detector,
+    shape=(),
+    section="circle",
+    orientations_=ORIENTATIONS,
+):
+    an = azimuthal_rows(
+        eta,
+        sigma_a,
+        beta_n,
+        g,
+        order=order,
+        p_max=p_max,
+        detector=detector,
+        shape=shape,
+        section=section,
+        orientations_=orientations_,
+    )
     m = longitudinal_rows(beta_m, alpha, g, p_max=p_max, longitudinal=longitudinal)
     return lobe_sum(m, an, True)
 
 
-def far_field_rows(eta, sigma_a, beta_m, beta_n, alpha, g, order, p_max, longitudinal, detector, shape=(),
-                   section="circle", orientations_=ORIENTATIONS):
+def far_field_rows(
+    eta,
+    sigma_a,
+    beta_m,
+    beta_n,
+    alpha,
+    g,
+    order,
+    p_max,
+    longitudinal,
+    detector,
+    shape=(),
+    section="circle",
+    orientations_=ORIENTATIONS,
+):
     """``bcsdf_far`` on a :class:`RowGeometry` layout, (R, M, C), with a structured Jacobian.
 
     ``shape``, ``section`` and ``orientations_`` as :func:`_paths` (default: the circle).
     """
-    return _far_field_rows(eta, sigma_a, beta_m, beta_n, alpha, tuple(shape), g, order, p_max, longitudinal, detector,
-                           section, orientations_)
+    return _far_field_rows(
+        eta,
+        sigma_a,
+        beta_m,
+        beta_n,
+        alpha,
+        tuple(shape),
+        g,
+        order,
+        p_max,
+        longitudinal,
+        detector,
+        section,
+        orientations_,
+    )
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(7, 8, 9, 10, 11, 12))
-def _far_field_rows(eta, sigma_a, beta_m, beta_n, alpha, shape, g, order, p_max, longitudinal, detector, section,
-                    orientations_):
-    return _far_field_rows_plain(eta, sigma_a, beta_m, beta_n, alpha, g, order, p_max, longitudinal, detector, shape,
-                                 section, orientations_)
+def _far_field_rows(
+    eta,
+    sigma_a,
+    beta_m,
+    beta_n,
+    alpha,
+    shape,
+    g,
+    order,
+    p_max,
+    longitudinal,
+    detector,
+    section,
+    orientations_,
+):
+    return _far_field_rows_plain(
+        eta,
+        sigma_a,
+        beta_m,
+        beta_n,
+        alpha,
+        g,
+        order,
+        p_max,
+        longitudinal,
+        detector,
+        shape,
+        section,
+        orientations_,
+    )
 
 
 def _is_zero(t):
-    return all(isinstance(x, SymbolicZero) for x in jax.tree.leaves(t, is_leaf=lambda x: isinstance(x, SymbolicZero)))
+    return all(
+        isinstance(x, SymbolicZero) for x in jax.tree.leaves(t, is_leaf=lambda x: isinstance(x, SymbolicZero))
+    )
 
 
 def _far_field_rows_jvp(order, p_max, longitudinal, detector, section, orientations_, primals, tangents):
@@ -117,12 +210,14 @@ def _far_field_rows_jvp(order, p_max, longitudinal, detector, section, orientati
     """
     eta, sigma_a, beta_m, beta_n, alpha, shape, g = primals
     d_eta, d_sigma, d_bm, d_bn, d_alpha, d_shape, d_g = tangents
-    rows = functools.partial(_paths, g=g, order=order, p_max=p_max, section=section, orientations_=orientations_)
+    rows = functools.partial(
+        _paths, g=g, order=order, p_max=p_max, section=section, orientations_=orientations_
+    )
     paths, paths_e = jax.jvp(lambda e: rows(e, sigma_a, shape), (eta,), (jnp.ones_like(eta),))
     _, paths_s = jax.jvp(lambda sg: rows(eta, sg, shape), (sigma_a,), (jnp.ones_like(sigma_a),))
 
     def along_shape(j):
-        moved = lambda x: rows(eta, sigma_a, shape[:j] + (x,) + shape[j + 1:])  # noqa: E731
+        moved = lambda x: rows(eta, sigma_a, shape[:j] + (x,) + shape[j + 1 :])  # noqa: E731
         return jax.jvp(moved, (shape[j],), (jnp.ones_like(shape[j]),))[1]
 
     paths_k = [along_shape(j) for j in range(len(shape))]
@@ -131,19 +226,26 @@ def _far_field_rows_jvp(order, p_max, longitudinal, detector, section, orientati
     m = lo(beta_m, alpha)
     # Longitudinal tangents (cheap, per sample): one JVP batched over (beta_m, alpha).
     one, zero = jnp.ones_like(beta_m), jnp.zeros_like(beta_m)
-    m_t = jax.vmap(lambda tb, ta: jax.jvp(lo, (beta_m, alpha), (tb, ta))[1])(jnp.stack([one, zero]), jnp.stack([zero, one]))
+    m_t = jax.vmap(lambda tb, ta: jax.jvp(lo, (beta_m, alpha), (tb, ta))[1])(
+        jnp.stack([one, zero]), jnp.stack([zero, one])
+    )
     an, an_e, an_s, an_b = [], [], [], []
     an_k = [[] for _ in shape]
     x = g.phi[:, :, None]
     c = sigma_a.shape[-1]
-    lobes = zip(paths.attenuation, paths.exit_azimuth, paths_e.attenuation, paths_e.exit_azimuth, paths_s.attenuation)
+    lobes = zip(
+        paths.attenuation, paths.exit_azimuth, paths_e.attenuation, paths_e.exit_azimuth, paths_s.attenuation
+    )
     for p, (a_p, phi_p, a_e_p, phi_e_p, a_s_p) in enumerate(lobes):
         q = phi_p[:, None, :]
         shape_q = x.shape[:2] + q.shape[-1:]
 
         def d_along(phi_t, q=q, shape_q=shape_q):
-            return jax.jvp(lambda qq: detector_around_exit(x, qq, s, detector), (jnp.broadcast_to(q, shape_q),),
-                           (jnp.broadcast_to(phi_t[:, None, :], shape_q),))
+            return jax.jvp(
+                lambda qq: detector_around_exit(x, qq, s, detector),
+                (jnp.broadcast_to(q, shape_q),),
+                (jnp.broadcast_to(phi_t[:, None, :], shape_q),),
+            )
 
         d, d_e = d_along(phi_e_p)
         _, d_b = jax.jvp(lambda ss: detector_around_exit(x, q, ss, detector), (s,), (s_b,))
@@ -153,10 +255,10 @@ def _far_field_rows_jvp(order, p_max, longitudinal, detector, section, orientati
         a_k = [t.attenuation[p] for t in paths_k]
         n1 = contract(d, jnp.concatenate([a_p, a_e_p, *a_k, a_s_p], axis=-1))
         an.append(n1[..., :c])
-        an_e.append(contract(d_e, a_p) + n1[..., c:2 * c])
+        an_e.append(contract(d_e, a_p) + n1[..., c : 2 * c])
         for j, t in enumerate(paths_k):
-            an_k[j].append(contract(d_along(t.exit_azimuth[p])[1], a_p) + n1[..., (2 + j) * c:(3 + j) * c])
-        an_s.append(n1[..., (2 + len(shape)) * c:])
+            an_k[j].append(contract(d_along(t.exit_azimuth[p])[1], a_p) + n1[..., (2 + j) * c : (3 + j) * c])
+        an_s.append(n1[..., (2 + len(shape)) * c :])
         an_b.append(contract(d_b, a_p))
     an.append(paths.residual[:, None, :])
     an_e.append(paths_e.residual[:, None, :])
@@ -173,11 +275,27 @@ def _far_field_rows_jvp(order, p_max, longitudinal, detector, section, orientati
         if not isinstance(t, SymbolicZero):
             dy = dy + lobe_sum([mt[k] for mt in m_t], an, True) * t
     if not _is_zero(d_g):
-        d_g = jax.tree.map(lambda t, x: jnp.zeros_like(x) if isinstance(t, SymbolicZero) else t, d_g, g,
-                           is_leaf=lambda x: isinstance(x, SymbolicZero))
-        plain = functools.partial(_far_field_rows_plain, eta, sigma_a, beta_m, beta_n, alpha, order=order, p_max=p_max,
-                                  longitudinal=longitudinal, detector=detector, shape=shape, section=section,
-                                  orientations_=orientations_)
+        d_g = jax.tree.map(
+            lambda t, x: jnp.zeros_like(x) if isinstance(t, SymbolicZero) else t,
+            d_g,
+            g,
+            is_leaf=lambda x: isinstance(x, SymbolicZero),
+        )
+        plain = functools.partial(
+            _far_field_rows_plain,
+            eta,
+            sigma_a,
+            beta_m,
+            beta_n,
+            alpha,
+            order=order,
+            p_max=p_max,
+            longitudinal=longitudinal,
+            detector=detector,
+            shape=shape,
+            section=section,
+            orientations_=orientations_,
+        )
         _, j = jax.jvp(plain, (g,), (d_g,))
         dy = dy + j
     return y, dy

@@ -92,7 +92,7 @@ class ParameterVector(eqx.Module):
             out["eumelanin"], out["pheomelanin"] = eu, ph
             out["sigma_a"] = eu[..., None] * b_eu + ph[..., None] * b_ph
         else:
-            out["sigma_a"] = jnp.exp(z[..., g["sigma_a"][0]:g["sigma_a"][-1] + 1])
+            out["sigma_a"] = jnp.exp(z[..., g["sigma_a"][0] : g["sigma_a"][-1] + 1])
         if "aspect" in g:
             out["aspect"] = jnp.exp(at("aspect"))
         if "rotation" in g:
@@ -114,7 +114,7 @@ class ParameterVector(eqx.Module):
             z[g["pheomelanin"][0]] = math.log(max(float(phys["pheomelanin"]), 1e-6))
         else:
             s = np.broadcast_to(np.asarray(phys["sigma_a"], dtype=float), (self.num_channels,))
-            z[g["sigma_a"][0]:g["sigma_a"][-1] + 1] = np.log(np.maximum(s, 1e-6))
+            z[g["sigma_a"][0] : g["sigma_a"][-1] + 1] = np.log(np.maximum(s, 1e-6))
         if "aspect" in g:
             z[g["aspect"][0]] = math.log(float(phys["aspect"]))
         if "rotation" in g:
@@ -126,15 +126,20 @@ def _melanin_basis(num_channels, wavelengths):
     if wavelengths is None:
         if num_channels != 3:
             raise ValueError(
-                f"absorption='melanin' needs 3 (RGB) channels or wavelengths=, got {num_channels} channels")
+                f"absorption='melanin' needs 3 (RGB) channels or wavelengths=, got {num_channels} channels"
+            )
         return (tuple(EUMELANIN_SIGMA_A), tuple(PHEOMELANIN_SIGMA_A))
     wl = np.asarray(wavelengths, dtype=float)
     if wl.shape != (num_channels,):
-        raise ValueError(f"wavelengths must have one entry per channel ({num_channels}), got shape {wl.shape}")
+        raise ValueError(
+            f"wavelengths must have one entry per channel ({num_channels}), got shape {wl.shape}"
+        )
     if not np.all((wl >= 360) & (wl <= 780)):
         raise ValueError("wavelengths must be in [360, 780] nm")
-    return (tuple(float(x) for x in eumelanin_spectrum(jnp.asarray(wl))),
-            tuple(float(x) for x in pheomelanin_spectrum(jnp.asarray(wl))))
+    return (
+        tuple(float(x) for x in eumelanin_spectrum(jnp.asarray(wl))),
+        tuple(float(x) for x in pheomelanin_spectrum(jnp.asarray(wl))),
+    )
 
 
 def parameter_vector(num_channels, *, free, absorption, wavelengths, section="circle") -> ParameterVector:
@@ -146,8 +151,10 @@ def parameter_vector(num_channels, *, free, absorption, wavelengths, section="ci
     free = tuple(free)
     for f in free:
         if f not in names:
-            raise ValueError(f"free entries must be among {names} (absorption={absorption!r}, "
-                             f"cross_section={section!r}), got {f!r}")
+            raise ValueError(
+                f"free entries must be among {names} (absorption={absorption!r}, "
+                f"cross_section={section!r}), got {f!r}"
+            )
     if not free:
         raise ValueError("free must name at least one parameter")
     basis = _melanin_basis(num_channels, wavelengths) if absorption == "melanin" else None

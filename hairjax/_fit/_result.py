@@ -94,13 +94,21 @@ class FitResult:
 
         p = self.params
         params = {
-            "eta": float(p.eta), "sigma_a": [float(x) for x in np.asarray(p.sigma_a)], "beta_m": float(p.beta_m),
-            "beta_n": float(p.beta_n), "alpha_deg": math.degrees(float(p.alpha)), "scale": float(self.scale),
+            "eta": float(p.eta),
+            "sigma_a": [float(x) for x in np.asarray(p.sigma_a)],
+            "beta_m": float(p.beta_m),
+            "beta_n": float(p.beta_n),
+            "alpha_deg": math.degrees(float(p.alpha)),
+            "scale": float(self.scale),
         }
         se = self.stderr
         stderr = {
-            "eta": num(se["eta"]), "sigma_a": [num(x) for x in np.asarray(se["sigma_a"])], "beta_m": num(se["beta_m"]),
-            "beta_n": num(se["beta_n"]), "alpha_deg": num(math.degrees(float(se["alpha"]))), "scale": num(se["scale"]),
+            "eta": num(se["eta"]),
+            "sigma_a": [num(x) for x in np.asarray(se["sigma_a"])],
+            "beta_m": num(se["beta_m"]),
+            "beta_n": num(se["beta_n"]),
+            "alpha_deg": num(math.degrees(float(se["alpha"]))),
+            "scale": num(se["scale"]),
         }
         if self.melanin is not None:
             for k in MELANIN:
@@ -114,34 +122,76 @@ class FitResult:
         from .. import __version__
 
         return {
-            "cross_section": self.cross_section, "params": params, "stderr": stderr, "converged": bool(self.converged), "trustworthy": bool(self.trustworthy),
-            "warnings": list(self.warnings), "chi2_per_dof": num(self.chi2_per_dof), "chi2": num(self.chi2),
-            "dof": int(self.dof), "cost": num(self.cost), "steps": int(self.steps), "solver": self.solver,
-            "result": self.result, "loss": self.loss, "free": list(self.free), "channels": list(self.channels),
-            "sigma_given": bool(self.sigma_given), "seconds": float(self.seconds), "optimality": num(self.optimality),
+            "cross_section": self.cross_section,
+            "params": params,
+            "stderr": stderr,
+            "converged": bool(self.converged),
+            "trustworthy": bool(self.trustworthy),
+            "warnings": list(self.warnings),
+            "chi2_per_dof": num(self.chi2_per_dof),
+            "chi2": num(self.chi2),
+            "dof": int(self.dof),
+            "cost": num(self.cost),
+            "steps": int(self.steps),
+            "solver": self.solver,
+            "result": self.result,
+            "loss": self.loss,
+            "free": list(self.free),
+            "channels": list(self.channels),
+            "sigma_given": bool(self.sigma_given),
+            "seconds": float(self.seconds),
+            "optimality": num(self.optimality),
             "starts": [{"cost": num(c), "steps": int(s), "result": r} for c, s, r in self.starts],
             "hairjax_version": __version__,
         }
 
     def table(self, truth=None, truth_scale=None):
         """A text table of the fitted values with 1-sigma errors (and the truth, if given)."""
-        rows = [("eta", float(self.params.eta), self.stderr["eta"], None if truth is None else float(truth.eta))]
+        rows = [
+            ("eta", float(self.params.eta), self.stderr["eta"], None if truth is None else float(truth.eta))
+        ]
         sig = np.asarray(self.params.sigma_a)
         for k, ch in enumerate(self.channels):
-            rows.append((f"sigma_a[{ch}]", sig[k], np.asarray(self.stderr["sigma_a"])[k],
-                         None if truth is None else float(np.asarray(truth.sigma_a)[k])))
+            rows.append(
+                (
+                    f"sigma_a[{ch}]",
+                    sig[k],
+                    np.asarray(self.stderr["sigma_a"])[k],
+                    None if truth is None else float(np.asarray(truth.sigma_a)[k]),
+                )
+            )
         for name in ("beta_m", "beta_n"):
-            rows.append((name, float(getattr(self.params, name)), self.stderr[name],
-                         None if truth is None else float(getattr(truth, name))))
-        rows.append(("alpha (deg)", math.degrees(float(self.params.alpha)), math.degrees(float(self.stderr["alpha"])),
-                     None if truth is None else math.degrees(float(truth.alpha))))
+            rows.append(
+                (
+                    name,
+                    float(getattr(self.params, name)),
+                    self.stderr[name],
+                    None if truth is None else float(getattr(truth, name)),
+                )
+            )
+        rows.append(
+            (
+                "alpha (deg)",
+                math.degrees(float(self.params.alpha)),
+                math.degrees(float(self.stderr["alpha"])),
+                None if truth is None else math.degrees(float(truth.alpha)),
+            )
+        )
         rows.append(("scale", float(self.scale), self.stderr["scale"], truth_scale))
         if self.aspect is not None:
             rows.append(("aspect", float(self.aspect), self.stderr["aspect"], None))
         if self.rotation is not None:
-            rows.append(("rotation (deg)", math.degrees(float(self.rotation)),
-                         math.degrees(float(self.stderr["rotation"])), None))
-        head = f"{'parameter':<14}{'fitted':>12}{'1-sigma':>11}" + ("" if truth is None else f"{'true':>11}{'off/sigma':>11}")
+            rows.append(
+                (
+                    "rotation (deg)",
+                    math.degrees(float(self.rotation)),
+                    math.degrees(float(self.stderr["rotation"])),
+                    None,
+                )
+            )
+        head = f"{'parameter':<14}{'fitted':>12}{'1-sigma':>11}" + (
+            "" if truth is None else f"{'true':>11}{'off/sigma':>11}"
+        )
         lines = [head, "-" * len(head)]
         for name, v, e, t in rows:
             e = float(e)
@@ -155,7 +205,14 @@ class FitResult:
         return "\n".join(lines)
 
 
-_RELATIVE_LIMIT = {"sigma_a": 0.25, "beta_m": 0.25, "beta_n": 0.25, "scale": 0.25, "eumelanin": 0.25, "aspect": 0.05}
+_RELATIVE_LIMIT = {
+    "sigma_a": 0.25,
+    "beta_m": 0.25,
+    "beta_n": 0.25,
+    "scale": 0.25,
+    "eumelanin": 0.25,
+    "aspect": 0.05,
+}
 # Beyond these standard errors an angle is "poorly constrained" (radians).
 _ANGLE_LIMIT = {"alpha": math.radians(1.0), "rotation": math.radians(5.0)}
 
@@ -181,8 +238,11 @@ def _canonical_z(spec, z_free):
     are to be taken modulo pi."""
     z = np.array(z_free, dtype=float)
     free = list(spec.free_index)
-    at = {name: free.index(spec.groups[name][0]) for name in ("aspect", "rotation")
-          if name in spec.groups and spec.groups[name][0] in free}
+    at = {
+        name: free.index(spec.groups[name][0])
+        for name in ("aspect", "rotation")
+        if name in spec.groups and spec.groups[name][0] in free
+    }
     if "aspect" in at:
         flip = z[:, at["aspect"]] > 0
         z[:, at["aspect"]] = -np.abs(z[:, at["aspect"]])
@@ -191,8 +251,23 @@ def _canonical_z(spec, z_free):
     return z, at.get("rotation")
 
 
-def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_chi2, converged, result, others, order,
-            quadrature=(0.0, 1)):
+def _assess(
+    spec,
+    phys,
+    se,
+    corr,
+    labels,
+    chi2,
+    dof,
+    sigma_given,
+    loss,
+    robust_chi2,
+    converged,
+    result,
+    others,
+    order,
+    quadrature=(0.0, 1),
+):
     """Warnings, in words, and whether none of them is serious."""
     warn, serious = [], False
     if not converged:
@@ -213,7 +288,9 @@ def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_c
                 )
                 serious = True
             elif z < -5.0:
-                warn.append(f"chi2/dof = {x2:.3g} is well below 1: the stated sigma seem overestimated (standard errors too large)")
+                warn.append(
+                    f"chi2/dof = {x2:.3g} is well below 1: the stated sigma seem overestimated (standard errors too large)"
+                )
         else:
             warn.append(
                 "the data carry no sigma columns: chi2 cannot be checked against the noise; standard errors assume "
@@ -234,15 +311,27 @@ def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_c
         else:
             bad = np.any(e > _RELATIVE_LIMIT[name] * np.abs(v))
         if np.any(bad):
-            shown = f"{math.degrees(float(e)):.2g} deg" if name in _ANGLE_LIMIT else np.array2string(e, precision=2)
+            shown = (
+                f"{math.degrees(float(e)):.2g} deg"
+                if name in _ANGLE_LIMIT
+                else np.array2string(e, precision=2)
+            )
             warn.append(f"{name} is poorly constrained by these data (standard error {shown})")
             serious = True
-    if "rotation" in spec.free and float(phys["aspect"]) > 0.9 and any(w.startswith("rotation") for w in warn):
-        warn.append(f"the fitted section is nearly round (aspect {float(phys['aspect']):.3g}), so its rotation is "
-                    "hardly seen: fix the rotation, or fit cross_section='circle' or 'random'")
+    if (
+        "rotation" in spec.free
+        and float(phys["aspect"]) > 0.9
+        and any(w.startswith("rotation") for w in warn)
+    ):
+        warn.append(
+            f"the fitted section is nearly round (aspect {float(phys['aspect']):.3g}), so its rotation is "
+            "hardly seen: fix the rotation, or fit cross_section='circle' or 'random'"
+        )
     for name in ("beta_m", "beta_n"):
         if name in spec.free and not 0.02 < float(phys[name]) < 0.95:
-            warn.append(f"{name} = {float(phys[name]):.3g} is at the edge of its range: the data may not determine it")
+            warn.append(
+                f"{name} = {float(phys[name]):.3g} is at the edge of its range: the data may not determine it"
+            )
             serious = True
     if "sigma_a" in spec.free and np.any(np.asarray(phys["sigma_a"]) < 1e-3):
         warn.append("some sigma_a is ~0 (< 1e-3): the fit pushed it to the bound of its range")
@@ -251,7 +340,9 @@ def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_c
         c = np.abs(corr[iu])
         if c.size and np.nanmax(c) > 0.999:
             k = int(np.nanargmax(c))
-            warn.append(f"{labels[iu[0][k]]} and {labels[iu[1][k]]} are nearly degenerate (correlation {corr[iu][k]:+.4f})")
+            warn.append(
+                f"{labels[iu[0][k]]} and {labels[iu[1][k]]} are nearly degenerate (correlation {corr[iu][k]:+.4f})"
+            )
             serious = True
     # Quadrature over h: the error of the order-n rule grows fast once the azimuthal logistic
     # scale s is below ~4 node spacings (measured against the reference rule, docs/fitting.md:
@@ -270,7 +361,8 @@ def _assess(spec, phys, se, corr, labels, chi2, dof, sigma_given, loss, robust_c
         more = " and orientations" if spec.section == "random" else ""
         warn.append(
             f"the model's quadrature error at order={order} is {math.sqrt(q_chi2 / n_readings):.2g} sigma rms (against "
-            f"twice the nodes over h{more}): it may bias the fit; refit with order >= {2 * order}")
+            f"twice the nodes over h{more}): it may bias the fit; refit with order >= {2 * order}"
+        )
         serious = True
     for note in others:
         warn.append(note)
@@ -286,7 +378,9 @@ def _covariance(jtj):
     null = lam <= lam_max * 1e3 * np.finfo(float).eps * jtj.shape[0]
     inv = np.where(null, 0.0, 1.0 / np.where(null, 1.0, lam))
     cov = (vec * inv) @ vec.T
-    undetermined = np.any(np.abs(vec[:, null]) > 1e-3, axis=1) if np.any(null) else np.zeros(jtj.shape[0], bool)
+    undetermined = (
+        np.any(np.abs(vec[:, null]) > 1e-3, axis=1) if np.any(null) else np.zeros(jtj.shape[0], bool)
+    )
     return cov, undetermined
 
 
@@ -338,21 +432,38 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
         apart = vals[k] - vals[best]
         if rot_at is not None:  # the same ellipse at rotations pi apart
             apart[rot_at] -= math.pi * np.round(apart[rot_at] / math.pi)
-        if costs[k] - costs[best] < max(1.0, 1e-3 * costs[best]) * inflate**2 and np.any(np.abs(apart) > 3 * sd_sub):
+        if costs[k] - costs[best] < max(1.0, 1e-3 * costs[best]) * inflate**2 and np.any(
+            np.abs(apart) > 3 * sd_sub
+        ):
             others.append(
                 f"start {k} reached a different minimum of nearly the same cost ({costs[k]:.6g} vs {costs[best]:.6g} "
                 "on the subsample): the data do not single out one solution"
             )
             break
     if optimality > 0.1:
-        others.append(f"the solver stopped {optimality:.2g} standard errors from the optimum (a Gauss-Newton step away)")
+        others.append(
+            f"the solver stopped {optimality:.2g} standard errors from the optimum (a Gauss-Newton step away)"
+        )
     names = result_names()
     code = int(core.result)
     result = names.get(code, str(code))
     converged = code == 0
     warnings, trustworthy = _assess(
-        spec, phys, se, corr, labels, chi2, dof, sigma_given, cfg.opts.loss, robust_chi2, converged, result, others,
-        cfg.opts.order, (float(core.quadrature_chi2), n_readings),
+        spec,
+        phys,
+        se,
+        corr,
+        labels,
+        chi2,
+        dof,
+        sigma_given,
+        cfg.opts.loss,
+        robust_chi2,
+        converged,
+        result,
+        others,
+        cfg.opts.order,
+        (float(core.quadrature_chi2), n_readings),
     )
     params = HairParams(*(phys[k] for k in FIELDS))
     melanin = None
@@ -361,15 +472,37 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
     for k in PARAMETERS + MELANIN + SHAPE_PARAMETERS["ellipse"]:
         if k in phys and k not in se:
             se[k] = np.full(np.shape(phys[k]), np.nan)
-    starts = [(float(c), int(s), names.get(int(r), str(int(r))))
-              for c, s, r in zip(costs, np.asarray(core.start_steps), np.asarray(core.start_results))]
+    starts = [
+        (float(c), int(s), names.get(int(r), str(int(r))))
+        for c, s, r in zip(costs, np.asarray(core.start_steps), np.asarray(core.start_results))
+    ]
     return FitResult(
-        params=params, scale=float(phys["scale"]), stderr=se, melanin=melanin, covariance=cov, labels=labels,
-        cost=float(core.cost), chi2=chi2, dof=dof, chi2_per_dof=chi2 / dof if dof > 0 else float("nan"),
-        residuals=np.asarray(core.residual), model=np.asarray(core.model), steps=int(core.steps),
-        result=result, converged=converged, solver=cfg.solver, loss=cfg.opts.loss, free=spec.free,
-        channels=tuple(problem_channels), sigma_given=sigma_given, seconds=seconds, warnings=warnings,
-        trustworthy=trustworthy, starts=starts, optimality=optimality, cross_section=spec.section,
+        params=params,
+        scale=float(phys["scale"]),
+        stderr=se,
+        melanin=melanin,
+        covariance=cov,
+        labels=labels,
+        cost=float(core.cost),
+        chi2=chi2,
+        dof=dof,
+        chi2_per_dof=chi2 / dof if dof > 0 else float("nan"),
+        residuals=np.asarray(core.residual),
+        model=np.asarray(core.model),
+        steps=int(core.steps),
+        result=result,
+        converged=converged,
+        solver=cfg.solver,
+        loss=cfg.opts.loss,
+        free=spec.free,
+        channels=tuple(problem_channels),
+        sigma_given=sigma_given,
+        seconds=seconds,
+        warnings=warnings,
+        trustworthy=trustworthy,
+        starts=starts,
+        optimality=optimality,
+        cross_section=spec.section,
         aspect=float(phys["aspect"]) if "aspect" in phys else None,
         rotation=float(phys["rotation"]) if "rotation" in phys else None,
     )

@@ -61,8 +61,17 @@ def screen_grid(problem, grid_eb, grid_ma, sigma_cands, opts, scale_fixed, per_c
     n_shape = grid_eb.shape[-1] - 2
 
     def an_for(eb):
-        terms = azimuthal_rows(eb[0], flat, eb[1], g, order=opts.order, p_max=opts.p_max, detector=opts.detector,
-                               shape=tuple(eb[2 + j] for j in range(n_shape)), section=opts.section)
+        terms = azimuthal_rows(
+            eb[0],
+            flat,
+            eb[1],
+            g,
+            order=opts.order,
+            p_max=opts.p_max,
+            detector=opts.detector,
+            shape=tuple(eb[2 + j] for j in range(n_shape)),
+            section=opts.section,
+        )
         return [t.reshape(t.shape[:-1] + (n_s, c)) for t in terms]
 
     def m_for(ma):
@@ -90,7 +99,11 @@ def screen_grid(problem, grid_eb, grid_ma, sigma_cands, opts, scale_fixed, per_c
     onehot = jax.nn.one_hot(best, n_s, dtype=v.dtype)  # (E, K, C, S)
     model_sel = jnp.einsum("ekrmsc,ekcs->ekrmc", model, onehot)
     chosen = jnp.einsum("sc,ekcs->ekc", sigma_cands, onehot)
-    scale = best_scale(model_sel, v, w2) if scale_fixed is None else jnp.broadcast_to(scale_fixed, model_sel.shape[:2])
+    scale = (
+        best_scale(model_sel, v, w2)
+        if scale_fixed is None
+        else jnp.broadcast_to(scale_fixed, model_sel.shape[:2])
+    )
     r = (scale[..., None, None, None] * model_sel - v) * problem.weight
     cost = jnp.sum(robust(r, opts.loss, opts.loss_scale) ** 2, axis=(-3, -2, -1))
     return cost, chosen, scale, best
@@ -142,7 +155,9 @@ def _screen_candidates(spec: ParameterVector, z_start, dtype):
     return eb, ma, ph["sigma_a"][None], False, None
 
 
-def screened_starts(problem: FitProblem, z_start, spec: ParameterVector, screen_opts, *, n_screen, screen_samples):
+def screened_starts(
+    problem: FitProblem, z_start, spec: ParameterVector, screen_opts, *, n_screen, screen_samples
+):
     """The ``n_screen`` best grid points as full z vectors (n, size), and their screening costs (n,).
 
     The grid (:data:`GRID`, per-channel levels of sigma_a or melanin) is evaluated on a
@@ -161,8 +176,13 @@ def screened_starts(problem: FitProblem, z_start, spec: ParameterVector, screen_
     e_idx, k_idx = top // ma.shape[0], top % ma.shape[0]
     z = jnp.broadcast_to(z_start, (n, spec.size))
     logit = lambda b: jnp.log(b) - jnp.log1p(-b)  # noqa: E731
-    upd = {"eta": jnp.log(eb[e_idx, 0] - 1.0), "beta_n": logit(eb[e_idx, 1]), "beta_m": logit(ma[k_idx, 0]),
-           "alpha": ma[k_idx, 1], "scale": jnp.log(scale.reshape(-1)[top])}
+    upd = {
+        "eta": jnp.log(eb[e_idx, 0] - 1.0),
+        "beta_n": logit(eb[e_idx, 1]),
+        "beta_m": logit(ma[k_idx, 0]),
+        "alpha": ma[k_idx, 1],
+        "scale": jnp.log(scale.reshape(-1)[top]),
+    }
     if spec.section != "circle":
         upd["aspect"] = jnp.log(eb[e_idx, 2])
     if spec.section == "ellipse":
@@ -177,5 +197,5 @@ def screened_starts(problem: FitProblem, z_start, spec: ParameterVector, screen_
                 z = z.at[:, g[name][0]].set(jnp.log(jnp.maximum(pick[:, j], 1e-6)))
     elif "sigma_a" in spec.free:
         sig = chosen.reshape(-1, spec.num_channels)[top]
-        z = z.at[:, g["sigma_a"][0]:g["sigma_a"][-1] + 1].set(jnp.log(sig))
+        z = z.at[:, g["sigma_a"][0] : g["sigma_a"][-1] + 1].set(jnp.log(sig))
     return z, flat[top]

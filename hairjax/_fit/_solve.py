@@ -63,9 +63,24 @@ def full_z(z_free, z_fixed, spec):
 def model(ph, problem, opts):
     """bcsdf_far on the layout, (R, M, C): at the detector, or averaged over the aperture stencil."""
     shape = tuple(ph[k] for k in SHAPE_PARAMETERS[opts.section])
-    f = lambda g: far_field_rows(ph["eta"], ph["sigma_a"], ph["beta_m"], ph["beta_n"], ph["alpha"], g,  # noqa: E731
-                                 opts.order, opts.p_max, opts.longitudinal, opts.detector, shape, opts.section,
-                                 opts.orientations)
+
+    def f(g):
+        return far_field_rows(
+            ph["eta"],
+            ph["sigma_a"],
+            ph["beta_m"],
+            ph["beta_n"],
+            ph["alpha"],
+            g,  # noqa: E731
+            opts.order,
+            opts.p_max,
+            opts.longitudinal,
+            opts.detector,
+            shape,
+            opts.section,
+            opts.orientations,
+        )
+
     if problem.stencil is None:
         return f(problem.geometry)
     return jnp.mean(jax.vmap(f)(problem.stencil), axis=0)
@@ -135,8 +150,21 @@ class SolveOutcome(NamedTuple):
     jacobian: jnp.ndarray | None
 
 
-def solve(problem, z0_free, z_fixed, spec, opts, solver, rtol, atol, max_steps, adjoint, *, with_jacobian=False,
-          curvature=1.0) -> SolveOutcome:
+def solve(
+    problem,
+    z0_free,
+    z_fixed,
+    spec,
+    opts,
+    solver,
+    rtol,
+    atol,
+    max_steps,
+    adjoint,
+    *,
+    with_jacobian=False,
+    curvature=1.0,
+) -> SolveOutcome:
     """One optimistix solve from ``z0_free``.
 
     The solver sees the residuals times :func:`_residual_scale`; cost, residual and Jacobian
@@ -148,7 +176,12 @@ def solve(problem, z0_free, z_fixed, spec, opts, solver, rtol, atol, max_steps, 
     c = _residual_scale(problem, nf, curvature)
     args = (problem, z_fixed, spec, opts, c)
     sol = optx.least_squares(
-        _scaled_residual, _make_solver(solver, rtol, atol), z0_free, args=args, max_steps=max_steps, throw=False,
+        _scaled_residual,
+        _make_solver(solver, rtol, atol),
+        z0_free,
+        args=args,
+        max_steps=max_steps,
+        throw=False,
         adjoint=adjoint,
     )
     f_info = getattr(sol.state, "f_info", None)
@@ -158,7 +191,9 @@ def solve(problem, z0_free, z_fixed, spec, opts, solver, rtol, atol, max_steps, 
     else:
         r = residual(sol.value, args[:-1])
         jac = jax.jacfwd(residual)(sol.value, args[:-1]).reshape(-1, nf) if with_jacobian else None
-    return SolveOutcome(sol.value, sol.stats["num_steps"], result_code(sol.result), 0.5 * jnp.sum(r * r), r, jac)
+    return SolveOutcome(
+        sol.value, sol.stats["num_steps"], result_code(sol.result), 0.5 * jnp.sum(r * r), r, jac
+    )
 
 
 def diagnostics(problem, z_free, z_fixed, spec, opts, r, jac):
@@ -191,7 +226,6 @@ def quadrature_chi2(problem, z_full, spec, opts):
 def linear_scale(problem, z, spec, opts):
     ph = spec.to_physical(z)
     return best_scale(model(ph, problem, opts), problem.value, problem.weight**2)
-
 
 
 def best_scale(model_values, value, weight2):
