@@ -1,7 +1,11 @@
 """Test configuration: float64 available (tests pick their dtype explicitly), and JAX's
-persistent compilation cache for every program the suite compiles (HAIRJAX_JAX_CACHE, else
-.jax_cache in the checkout; .ci/run keeps one across runs), so that a second run mostly
-loads what the first compiled (docs/performance.md)."""
+persistent compilation cache (HAIRJAX_JAX_CACHE, else .jax_cache in the checkout; .ci/run
+keeps one across runs). The cache holds the programs without host callbacks: the chunked
+drivers' and select_model's (their checks are deferred out of the program,
+hairjax._validate.deferred), and the many small programs of eager operations. A program that
+holds equinox's ``error_if`` (the run-time checks of a traced call) carries its callback's
+address, which enters JAX's cache key, so it is compiled again in every process
+(docs/performance.md)."""
 
 import os
 
@@ -12,11 +16,10 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 _cache = os.environ.get("HAIRJAX_JAX_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))
-# Every program goes to the persistent cache, however quick its compile: the suite compiles
-# thousands of small programs (eager operations, each test's shapes), and with a 0.5 s
+# Every cacheable program goes to the persistent cache, however quick its compile: the suite
+# compiles thousands of small programs (eager operations, each test's shapes), and with a 0.5 s
 # threshold most of them were compiled again in every run (test_core.py: 68 s warm with the
-# threshold, 30 s without). Cached programs are keyed on their HLO, so a warm cache stays
-# valid across edits that do not change the programs.
+# threshold, 30 s without).
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 DTYPES = ("float32", "float64")

@@ -34,10 +34,6 @@ CSV_PATH = next((p for p in _CSV_CANDIDATES if p is not None and p.is_file()), N
 needs_csv = pytest.mark.skipif(CSV_PATH is None, reason=f"{_CSV_NAME} not found (set HAIRJAX_PBRT_CSV)")
 needs_mitsuba = pytest.mark.usefixtures("mitsuba_llvm")
 
-# One worker runs the whole file: its module fixtures (peer tables, renders) are computed once
-# (--dist loadgroup).
-pytestmark = pytest.mark.xdist_group("compat")
-
 mitsuba_eval = jax.jit(compat.mitsuba_eval, static_argnames="bessel")
 
 

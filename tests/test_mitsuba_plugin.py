@@ -15,11 +15,7 @@ import numpy as np
 import pytest
 from peers import MITSUBA_SKIP_REASON, mitsuba_variants
 
-# One worker runs the whole file: its renders are a module fixture (--dist loadgroup).
-pytestmark = [
-    pytest.mark.skipif("llvm_ad_rgb" not in mitsuba_variants(), reason=MITSUBA_SKIP_REASON),
-    pytest.mark.xdist_group("mitsuba_plugin"),
-]
+pytestmark = pytest.mark.skipif("llvm_ad_rgb" not in mitsuba_variants(), reason=MITSUBA_SKIP_REASON)
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 import render_check as rc  # noqa: E402

@@ -25,10 +25,6 @@ import render_check as rc  # noqa: E402
 
 from hairjax import export  # noqa: E402
 
-# One worker runs the whole file: its module fixtures (peer tables, renders) are computed once
-# (--dist loadgroup).
-pytestmark = pytest.mark.xdist_group("render_roundtrip")
-
 
 def _cycles_or_skip():
     try:
