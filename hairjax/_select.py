@@ -8,7 +8,9 @@ cheapest one whose error stays under the tolerance, with its error and measured 
 Candidates (the knobs that trade accuracy for time):
   p_max (explicit lobes, 1..3, the rest going to the residual), the residual lobe on/off, the Bessel function of M_p
   ("exact", or pbrt's / Mitsuba's cheaper approximations), the far-field quadrature order,
-  and the precision (float32 / float64).
+  and the precision (float32 / float64); for an elliptical scene (``cross_section``), also the
+circle of equal area in its place (``section="circle"``), which is cheaper and, for a nearly
+round fiber, within the tolerance (docs/cross_sections.md §8).
 Reference: the library's model (Chiang 2016: p_max = 3 explicit lobes plus the residual) at
 high accuracy: exact Bessel, float64, and (far field) the 256 x 16-node composite rule.
 p_max > 3 is a different model (explicit lobes replace part of the uniform residual; the
@@ -37,12 +39,14 @@ import math
 import time
 from typing import NamedTuple, Optional
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _compile, _validate
 from ._bcsdf import bcsdf, bcsdf_far
+from ._cross_section import Circle, Ellipse, check_cross_section
 from ._params import FIELDS, HairParams
 from ._tuning import SELECT_PROGRAMS
 
@@ -62,6 +66,9 @@ class ModelConfig(NamedTuple):
     longitudinal: str
     order: Optional[int]  # far-field quadrature nodes; None for the near field
     dtype: str
+    # "circle", or the scene's elliptical section evaluated exactly: "ellipse" (a fixed
+    # rotation) or "random" (random orientation); the section itself is passed at the call.
+    section: str = "circle"
 
     @property
     def kwargs(self) -> dict:
@@ -70,8 +77,9 @@ class ModelConfig(NamedTuple):
             kw["order"] = self.order
         return kw
 
-    def __call__(self, params: HairParams, wo, wi, h=None):
-        """Evaluate this configuration (inputs cast to its precision)."""
+    def __call__(self, params: HairParams, wo, wi, h=None, cross_section=None):
+        """Evaluate this configuration (inputs cast to its precision); ``cross_section`` is the
+        scene's section, used unless the configuration is the circle's."""
         if self.dtype == "float64" and not _x64():
             raise ValueError(
                 "this configuration computes in float64, which needs jax_enable_x64: call "
@@ -79,9 +87,17 @@ class ModelConfig(NamedTuple):
             )
         cast = lambda x: jnp.asarray(x, self.dtype)  # noqa: E731
         params = jax.tree_util.tree_map(cast, params)
+        if self.section == "circle":
+            section = Circle()
+            if isinstance(cross_section, Ellipse):
+                # The circle of equal area: radius sqrt(a b), so sigma_a per that radius.
+                radius = cast(jnp.sqrt(cross_section.a * cross_section.b))
+                params = eqx.tree_at(lambda p: p.sigma_a, params, params.sigma_a * radius[..., None])
+        else:
+            section = jax.tree_util.tree_map(cast, check_cross_section(cross_section))
         if self.field == "near":
-            return bcsdf(params, cast(wo), cast(wi), cast(h), **self.kwargs)
-        return bcsdf_far(params, cast(wo), cast(wi), **self.kwargs)
+            return bcsdf(params, cast(wo), cast(wi), cast(h), cross_section=section, **self.kwargs)
+        return bcsdf_far(params, cast(wo), cast(wi), cross_section=section, **self.kwargs)
 
 
 class Selection(NamedTuple):
@@ -110,19 +126,24 @@ def _proxy_cost(c: ModelConfig) -> float:
     m = lobes * (1.0 if c.longitudinal == "exact" else 1.15)
     nodes = 1 if c.field == "near" else c.order
     az = nodes * (0.6 + 1.0 * c.p_max + 0.3 * int(c.residual))
-    return (m + az) * (0.7 if c.dtype == "float32" else 1.0)
+    # The exact elliptical trace: ~2.4x the circle near, ~1.6x far; 16 orientations for the
+    # random one (docs/cross_sections.md §9).
+    section = {"circle": 1.0, "ellipse": 2.0, "random": 30.0}[c.section]
+    return (m + az) * section * (0.7 if c.dtype == "float32" else 1.0)
 
 
-def candidates(field: str, dtypes=("float32", "float64")):
-    """Every candidate configuration of ``field`` in ``dtypes``, cheapest (by the cost model) first."""
+def candidates(field: str, dtypes=("float32", "float64"), sections=("circle",)):
+    """Every candidate configuration of ``field`` in ``dtypes`` and ``sections``, cheapest (by
+    the cost model) first."""
     orders = (None,) if field == "near" else FAR_ORDERS
     out = [
-        ModelConfig(field, p, r, b, o, d)
+        ModelConfig(field, p, r, b, o, d, s)
         for p in range(1, REFERENCE_P_MAX + 1)
         for r in (True, False)
         for b in BESSELS
         for o in orders
         for d in dtypes
+        for s in sections
     ]
     return sorted(out, key=_proxy_cost)
 
@@ -141,11 +162,14 @@ def _compiled(config: ModelConfig):
     callback. ``.program`` is the compiled program itself, returning ``(values, failed)``;
     calling the result raises on bad input.
     """
-    program = _compile.jit(_validate.deferred(lambda params, wo, wi, h: config(params, wo, wi, h)))
+    program = _compile.jit(
+        _validate.deferred(lambda params, wo, wi, h, section: config(params, wo, wi, h, section))
+    )
 
-    def run(params, wo, wi, h):
-        out, failed = program(params, wo, wi, h)
-        _validate.raise_failed([failed], lambda _: config(params, wo, wi, h))
+    def run(params, wo, wi, h, section=None):
+        section = Circle() if section is None else section
+        out, failed = program(params, wo, wi, h, section)
+        _validate.raise_failed([failed], lambda _: config(params, wo, wi, h, section))
         return out
 
     run.program = program
@@ -154,18 +178,20 @@ def _compiled(config: ModelConfig):
 
 @functools.lru_cache(maxsize=2)
 def _reference_program(field):
-    def reference(params, wo, wi, h):
-        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
+    def reference(params, wo, wi, h, section):
+        params, section = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), (params, section))
         wo, wi = jnp.asarray(wo, jnp.float64), jnp.asarray(wi, jnp.float64)
         if field == "near":
-            return bcsdf(params, wo, wi, jnp.asarray(h, jnp.float64), p_max=REFERENCE_P_MAX)
-        return bcsdf_far(params, wo, wi, p_max=REFERENCE_P_MAX, azimuthal="reference")
+            return bcsdf(
+                params, wo, wi, jnp.asarray(h, jnp.float64), p_max=REFERENCE_P_MAX, cross_section=section
+            )
+        return bcsdf_far(params, wo, wi, p_max=REFERENCE_P_MAX, azimuthal="reference", cross_section=section)
 
     return jax.jit(reference)
 
 
-def _reference(field, params, wo, wi, h):
-    return _reference_program(field)(params, wo, wi, h)
+def _reference(field, params, wo, wi, h, section):
+    return _reference_program(field)(params, wo, wi, h, section)
 
 
 def probe_pairs(n: int, seed: int = 0):
@@ -225,16 +251,21 @@ def _stack(params_list):
     return HairParams(**arrs)
 
 
-def reference_values(field, params_list, wo, wi, h):
+def reference_values(field, params_list, wo, wi, h, cross_section=None):
     """Reference values in float64, (samples, pairs, C), whatever ``jax_enable_x64`` says
-    (computed under a scoped ``jax.enable_x64(True)``)."""
+    (computed under a scoped ``jax.enable_x64(True)``), for the scene's ``cross_section``
+    (default the circle)."""
     wo, wi, h = (np.asarray(x, np.float64) for x in (wo, wi, h))
     arrays = [{k: np.asarray(getattr(p, k), np.float64) for k in FIELDS} for p in params_list]
+    section = Circle() if cross_section is None else cross_section
+    leaves, treedef = jax.tree_util.tree_flatten(section)
+    leaves = [np.asarray(x, np.float64) for x in leaves]
     with jax.enable_x64(True):
         params_list = [HairParams(**a) for a in arrays]  # float64 leaves: built inside the scope
+        section = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
         if field == "near":
-            return np.asarray(_reference(field, _stack(params_list), wo[None], wi[None], h[None]))
-        return np.stack([np.asarray(_reference(field, p, wo, wi, h)) for p in params_list])
+            return np.asarray(_reference(field, _stack(params_list), wo[None], wi[None], h[None], section))
+        return np.stack([np.asarray(_reference(field, p, wo, wi, h, section)) for p in params_list])
 
 
 def _cast(config: ModelConfig, params, wo, wi, h):
@@ -245,7 +276,16 @@ def _cast(config: ModelConfig, params, wo, wi, h):
 
 
 def model_error(
-    config: ModelConfig, params_list, wo, wi, h, refs=None, *, floor: float = 1e-3, stop_above=None
+    config: ModelConfig,
+    params_list,
+    wo,
+    wi,
+    h,
+    refs=None,
+    *,
+    floor: float = 1e-3,
+    stop_above=None,
+    cross_section=None,
 ) -> float:
     """Max relative error (with ``floor``) of ``config`` against the reference over the samples.
 
@@ -255,7 +295,9 @@ def model_error(
     reject the candidate: most candidates fail on the range's corners, which
     :func:`select_model` puts first).
     """
-    ref = np.asarray(refs if refs is not None else reference_values(config.field, params_list, wo, wi, h))
+    section = Circle() if cross_section is None else cross_section
+    ref = refs if refs is not None else reference_values(config.field, params_list, wo, wi, h, section)
+    ref = np.asarray(ref)
 
     def error(v, r):
         e = np.abs(v - r) / np.maximum(np.abs(r), floor)
@@ -263,22 +305,26 @@ def model_error(
 
     if config.field == "near":
         args = _cast(config, _stack(params_list), wo[None], wi[None], h[None])
-        return error(np.asarray(_compiled(config)(*args), np.float64), ref)
+        return error(np.asarray(_compiled(config)(*args, section), np.float64), ref)
     # The far field's node axis does not broadcast against batched parameters: loop.
     worst = 0.0
     for p, r in zip(params_list, ref):
-        worst = max(worst, error(np.asarray(_compiled(config)(*_cast(config, p, wo, wi, h)), np.float64), r))
+        value = _compiled(config)(*_cast(config, p, wo, wi, h), section)
+        worst = max(worst, error(np.asarray(value, np.float64), r))
         if stop_above is not None and worst > stop_above:
             break
     return worst
 
 
-def measure_cost(config: ModelConfig, params: HairParams, *, pairs: int = 1 << 16, reps: int = 5) -> float:
+def measure_cost(
+    config: ModelConfig, params: HairParams, *, pairs: int = 1 << 16, reps: int = 5, cross_section=None
+) -> float:
     """ns per evaluation of the jitted configuration on ``pairs`` random pairs (best of ``reps``:
     on a shared machine the minimum is the least disturbed figure), compiled with
     :func:`hairjax.compiler_options` as the chunked drivers are."""
     wo, wi, h = probe_pairs(pairs, seed=123)
-    args = _cast(config, params, wo, wi, h)
+    section = Circle() if cross_section is None else cross_section
+    args = (*_cast(config, params, wo, wi, h), section)
     run = _compiled(config)  # inputs already in the configuration's precision: its casts are no-ops
     run(*args)  # warm-up; raises on bad input
     fn = run.program  # timed without the host's read of the check flag
@@ -319,6 +365,7 @@ def select_model(
     time_best: int = 3,
     time_pairs: int = 1 << 16,
     seed: int = 0,
+    cross_section=None,
 ) -> Selection:
     """The cheapest configuration whose error against the reference stays under ``tolerance``.
 
@@ -335,6 +382,11 @@ def select_model(
       safety: a candidate must reach ``safety * tolerance`` on the probe set, a margin for
         parameters and directions it has not seen.
       time_best: how many of the cheapest passing candidates are timed (jit, ``time_pairs``).
+      cross_section: the scene's section, :class:`hairjax.Circle` (``None``, the default) or
+        :class:`hairjax.Ellipse`. The reference is that section, exact; for an ellipse the
+        candidates are the section itself (``config.section`` "ellipse" or "random") and the
+        circle of equal area (``"circle"``: radius sqrt(a b), sigma_a per that radius), which
+        wins where the fiber is round enough for the tolerance.
 
     Returns a :class:`Selection`: the configuration, its probe error and measured ns per
     evaluation, and the same for the library's default configuration. If no candidate passes
@@ -356,14 +408,19 @@ def select_model(
         )  # corners first: see model_error
     else:
         params_list = _as_list(params)
+    section = Circle() if cross_section is None else check_cross_section(cross_section)
+    kind = (
+        "circle" if isinstance(section, Circle) else ("random" if section.random_orientation else "ellipse")
+    )
+    sections = ("circle",) if kind == "circle" else ("circle", kind)
     wo, wi, h = probe_pairs(pairs, seed)
-    refs = reference_values(field, params_list, wo, wi, h)
+    refs = reference_values(field, params_list, wo, wi, h, section)
     dtypes = _dtypes()
     target = safety * tolerance
     passing = []
     best_proxy = math.inf
     errors = {}
-    pool = candidates(field, dtypes)
+    pool = candidates(field, dtypes, sections)
     if field == "far":
         # The quadrature order sets the far field's error floor (aliasing of narrow lobes): an
         # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
@@ -371,8 +428,10 @@ def select_model(
         # most of the candidates, each one far-field compile and call or more.
         floor_order = None
         for order in FAR_ORDERS:
-            faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, dtypes[-1])
-            e = model_error(faithful, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+            faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, dtypes[-1], kind)
+            e = model_error(
+                faithful, params_list, wo, wi, h, refs, floor=floor, stop_above=target, cross_section=section
+            )
             if e <= target:  # passed on every sample: its error is complete, reused by the search below
                 errors[faithful], floor_order = e, order
                 break
@@ -383,7 +442,9 @@ def select_model(
         e = (
             errors[c]
             if c in errors
-            else model_error(c, params_list, wo, wi, h, refs, floor=floor, stop_above=target)
+            else model_error(
+                c, params_list, wo, wi, h, refs, floor=floor, stop_above=target, cross_section=section
+            )
         )
         if e <= target:  # evaluated on every sample (a rejected candidate's error may be partial)
             errors[c] = e
@@ -399,13 +460,18 @@ def select_model(
             )
         )
         raise ValueError(f"no candidate reaches {target:.2e} (safety * tolerance) on these parameters{hint}")
-    dflt = ModelConfig(field, **dict(DEFAULT_NEAR if field == "near" else DEFAULT_FAR, dtype=dtypes[-1]))
-    timed = sorted((measure_cost(c, params_list[0], pairs=time_pairs), c) for c in passing)
+    # The library's default: its default options on the scene's own section.
+    dflt = ModelConfig(
+        field, **dict(DEFAULT_NEAR if field == "near" else DEFAULT_FAR, dtype=dtypes[-1]), section=kind
+    )
+    timed = sorted(
+        (measure_cost(c, params_list[0], pairs=time_pairs, cross_section=section), c) for c in passing
+    )
     cost, best = timed[0]
     d_err = errors.get(dflt)
     if d_err is None:
-        d_err = model_error(dflt, params_list, wo, wi, h, refs, floor=floor)
+        d_err = model_error(dflt, params_list, wo, wi, h, refs, floor=floor, cross_section=section)
     d_cost = next((t for t, c in timed if c == dflt), None)
     if d_cost is None:
-        d_cost = measure_cost(dflt, params_list[0], pairs=time_pairs)
+        d_cost = measure_cost(dflt, params_list[0], pairs=time_pairs, cross_section=section)
     return Selection(best, errors[best], cost, dflt, d_err, d_cost)

@@ -152,3 +152,27 @@ def test_select_model_without_x64_measures_against_a_float64_reference():
     refs = reference_values("near", params, wo, wi, h)
     assert 0.0 < out["error"] <= 0.5e-2
     assert out["error"] == pytest.approx(model_error(config, params, wo, wi, h, refs), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_select_model_considers_the_cross_section():
+    """For an elliptical scene the reference is the exact elliptical model and the candidates
+    include the circle of equal area. A nearly round fiber (aspect 0.9999) gets the circle; a
+    flat one (aspect 0.7) keeps its section, the circle being far outside the tolerance there.
+    Expected values: the circle's error against the exact elliptical reference, measured here
+    with model_error (6e-3 at aspect 0.9999 on 256 probe pairs, ~400 at 0.7, relative with the
+    1e-3 floor), against the search's target safety * tolerance = 1e-2."""
+    import hairjax
+
+    near_round = hairjax.Ellipse(0.9999**-0.5, 0.9999**0.5, 0.3)
+    chosen = hairjax.select_model(2e-2, cross_section=near_round, pairs=64, time_best=1)
+    assert chosen.config.section == "circle" and chosen.error <= 1e-2
+    assert chosen.default.section == "ellipse"  # the library's default evaluates the section itself
+    flat = hairjax.Ellipse(0.7**-0.5, 0.7**0.5, 0.3)
+    chosen = hairjax.select_model(2e-2, cross_section=flat, pairs=64, time_best=1)
+    assert chosen.config.section == "ellipse" and chosen.error <= 1e-2
+    wo, wi, h = probe_pairs(64, 0)
+    circle = ModelConfig("near", 3, True, "exact", None, "float64", "circle")
+    assert model_error(circle, [HairParams()], wo, wi, h, cross_section=flat) > 1.0
+    with pytest.raises(ValueError, match="cross_section must be hairjax.Circle"):
+        hairjax.select_model(2e-2, cross_section="ellipse")
