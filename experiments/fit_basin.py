@@ -2,7 +2,7 @@
 
 Data. A brown hair (eumelanin 1.3, pbrt's "brown": sigma_a = 1.3 (0.419, 0.697, 1.37) =
 (0.545, 0.906, 1.781) per unit radius), eta 1.55, beta_m 0.3, beta_n 0.3, tilt 2 deg,
-calibration scale 2.5, seen by the demo's goniophotometer session (``hairjax.scan_geometry()``
+calibration scale 2.5, seen by the demo's goniophotometer scans (``hairjax.scan_geometry()``
 defaults: 5 light inclinations, on/near-cone azimuthal scans and incidence-plane scans, 1930
 samples x 3 channels), ``source="model"``, seed 7, and a point detector (``aperture_deg=0``),
 so that the fitted model is the model the data came from and the global minimum sits at the

@@ -22,7 +22,7 @@ GEOMETRY_FLAGS = ["--n-phi", "48", "--n-theta", "32", "--aperture", "0"]  # the 
 
 @pytest.fixture(autouse=True)
 def _same_cache(monkeypatch):
-    """The CLI's compilation cache is the one the test session uses (conftest)."""
+    """The CLI's compilation cache is the one the test run uses (conftest)."""
     monkeypatch.setenv("HAIRJAX_CACHE", jax.config.jax_compilation_cache_dir or "off")
 
 

@@ -1,7 +1,7 @@
 """The code examples of README.md and docs/*.md run as written, as a new user would run them.
 
 Every fenced block whose info string starts with ``python`` is run; the blocks of one file
-run in order in one namespace (a page reads as one session), in a fresh working directory
+run in order in one namespace (a page reads as one script), in a fresh working directory
 that holds ``DATA.csv``, the synthetic scans ``hairjax simulate --out DATA.csv`` writes (the
 file the docs' examples read). Nothing is imported for them: a block that forgets an import
 fails, as it would for a reader. Warnings are errors, as in the rest of the suite.
