@@ -350,8 +350,9 @@ def lobe_values(
             weight *= (width / width.sum(axis=1, keepdims=True))[..., None]
         weight = weight.reshape(block.shape[0], -1)
         thr = res.throughput.reshape(p_max, block.shape[0], -1, sigma_a.size)
-        # (Where a path has no exit, total internal reflection, its throughput is 0.)
-        exit_phi = np.nan_to_num(res.phi_diff).reshape(p_max, block.shape[0], -1)
+        # A path that ends in total internal reflection has no exit direction (the tracer's
+        # ``tir`` flag) and no throughput: its azimuth is set to 0, where it adds nothing.
+        exit_phi = np.where(res.tir, 0.0, res.phi_diff).reshape(p_max, block.shape[0], -1)
         residual = np.einsum(
             "bk,bkc->bc", weight, (res.residual + res.remaining).reshape(block.shape[0], -1, sigma_a.size)
         )

@@ -87,15 +87,22 @@ def _values(source):
     raise TypeError(f"expected HairParams, FitResult or a result dict, got {type(source).__name__}")
 
 
+def _section(source):
+    """(kind, aspect, rotation_deg) of a result's cross-section (aspect 1 for the circle)."""
+    from ._fit import FitResult
+    from .io import result_params
+
+    if isinstance(source, FitResult):
+        source = source.to_dict()
+    if not isinstance(source, dict) or source.get("cross_section", "circle") == "circle":
+        return "circle", 1.0, None
+    p = result_params(source)
+    return source["cross_section"], p["aspect"], p.get("rotation_deg")
+
+
 def _warn_circle_only(source, renderer):
     """A Python warning when the result's section is not the circle: ``renderer`` takes circles only."""
-    from ._fit import FitResult
-
-    kind = (
-        source.cross_section
-        if isinstance(source, FitResult)
-        else (source.get("cross_section", "circle") if isinstance(source, dict) else "circle")
-    )
+    kind = _section(source)[0]
     if kind != "circle":
         warnings.warn(
             f"the fitted cross-section ({kind}) is dropped: {renderer}'s hair model is circle-only; the export is the "
@@ -198,19 +205,6 @@ def _blender_melanin(sigma_a):
     }
 
 
-def _section(source):
-    """(kind, aspect, rotation_deg) of a result's cross-section (aspect 1 for the circle)."""
-    from ._fit import FitResult
-    from .io import result_params
-
-    if isinstance(source, FitResult):
-        source = source.to_dict()
-    if not isinstance(source, dict) or source.get("cross_section", "circle") == "circle":
-        return "circle", 1.0, None
-    p = result_params(source)
-    return source["cross_section"], p["aspect"], p.get("rotation_deg")
-
-
 def to_blender(source):
     """Blender Principled Hair BSDF settings: node properties, inputs and a Python snippet.
 
@@ -258,13 +252,12 @@ def to_blender(source):
     py.append('out = mat.node_tree.nodes["Material Output"]')
     py.append('mat.node_tree.links.new(node.outputs["BSDF"], out.inputs["Surface"])')
     py.extend(f"# {n}" for n in notes)
-    scale = 1.0 if kind == "circle" else aspect**-0.5  # sigma_a per the curve radius (module doc)
     return {
         "model": model,
         "parametrization": "ABSORPTION",
         "inputs": inputs,
         "offset_deg": -float(alpha_deg),
-        "melanin": _blender_melanin([s * scale for s in sigma_a]),
+        "melanin": _blender_melanin(inputs["Absorption Coefficient"]),  # per the curve radius
         "notes": notes,
         "python": "\n".join(py),
     }

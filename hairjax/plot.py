@@ -211,6 +211,18 @@ def _style_polar(ax, rmax, title, rscale):
     leg.get_frame().set_facecolor("white")
 
 
+def _lobe_axes(ax, params, *, mode, rscale, wavelengths):
+    """The lobe plots' option checks; the polar axes to draw on and the directions' dtype."""
+    _check_mode(mode)
+    _check_rscale(rscale)
+    _single_fiber(params, wavelengths)
+    return _new_axes(ax, polar=True), jnp.result_type(params.sigma_a, 1.0)
+
+
+def _field_label(h):
+    return "far field" if h is None else f"near field, h = {float(h):g}"
+
+
 def _check_rscale(rscale):
     if rscale not in ("linear", "sqrt"):
         raise ValueError(f"rscale must be 'linear' or 'sqrt', got {rscale!r}")
@@ -251,31 +263,17 @@ def azimuthal_lobes(
       num: number of phi samples; p_max, longitudinal, detector: as :func:`hairjax.bcsdf_far`.
       rscale: "linear" or "sqrt" radius (sqrt lifts the weak lobes next to R).
     """
-    _check_mode(mode)
-    _check_rscale(rscale)
-    _single_fiber(params, wavelengths)
-    ax = _new_axes(ax, polar=True)
-    dtype = jnp.result_type(params.sigma_a, 1.0)
+    ax, dtype = _lobe_axes(ax, params, mode=mode, rscale=rscale, wavelengths=wavelengths)
     phi = np.linspace(-np.pi, np.pi, num)
     st, ct = np.sin(theta_o), np.cos(theta_o)
     wo = jnp.asarray([st, ct, 0.0], dtype)
     wi = jnp.asarray(np.stack([np.full_like(phi, -st), ct * np.cos(phi), ct * np.sin(phi)], axis=-1), dtype)
     rmax = _draw_curves(
-        ax,
-        phi,
-        params,
-        wo,
-        wi,
-        h,
-        wavelengths=wavelengths,
-        mode=mode,
-        p_max=p_max,
-        longitudinal=longitudinal,
-        detector=detector,
-        rscale=rscale,
-    )
+        ax, phi, params, wo, wi, h, wavelengths=wavelengths, mode=mode, p_max=p_max,
+        longitudinal=longitudinal, detector=detector, rscale=rscale,
+    )  # fmt: skip
     ax.text(0.0, 0.75 * rmax, "to light", color="w", fontsize=7, ha="center", va="bottom")
-    field = "far field" if h is None else f"near field, h = {float(h):g}"
+    field = _field_label(h)
     _style_polar(
         ax, rmax, f"Azimuthal lobes, specular cone, theta_o = {np.degrees(theta_o):.0f} deg ({field})", rscale
     )
@@ -304,29 +302,15 @@ def longitudinal_lobes(
     (shifted by -2 alpha), TRT near it; TT peaks on the far side, psi ~ pi + theta_o.
     Arguments as :func:`azimuthal_lobes`.
     """
-    _check_mode(mode)
-    _check_rscale(rscale)
-    _single_fiber(params, wavelengths)
-    ax = _new_axes(ax, polar=True)
-    dtype = jnp.result_type(params.sigma_a, 1.0)
+    ax, dtype = _lobe_axes(ax, params, mode=mode, rscale=rscale, wavelengths=wavelengths)
     # Offset by half a step so that no sample lies exactly along the fiber axis.
     psi = np.linspace(-np.pi, np.pi, num, endpoint=False) + np.pi / num
     wo = jnp.asarray([np.sin(theta_o), np.cos(theta_o), 0.0], dtype)
     wi = jnp.asarray(np.stack([np.sin(psi), np.cos(psi), np.zeros_like(psi)], axis=-1), dtype)
     rmax = _draw_curves(
-        ax,
-        psi,
-        params,
-        wo,
-        wi,
-        h,
-        wavelengths=wavelengths,
-        mode=mode,
-        p_max=p_max,
-        longitudinal=longitudinal,
-        detector=detector,
-        rscale=rscale,
-    )
+        ax, psi, params, wo, wi, h, wavelengths=wavelengths, mode=mode, p_max=p_max,
+        longitudinal=longitudinal, detector=detector, rscale=rscale,
+    )  # fmt: skip
     top = 1.05 * rmax if rmax > 0 else 1.0
     ax.plot([np.pi / 2, -np.pi / 2], [top, top], color="0.8", lw=1.0, ls=(0, (1, 2)))  # the fiber axis
     ax.annotate(
@@ -336,7 +320,7 @@ def longitudinal_lobes(
         arrowprops=dict(arrowstyle="->", color="w", lw=1.2),
     )
     ax.text(np.pi / 2, 0.9 * top, "fiber axis", color="0.85", fontsize=7, ha="center")
-    field = "far field" if h is None else f"near field, h = {float(h):g}"
+    field = _field_label(h)
     _style_polar(
         ax,
         rmax,

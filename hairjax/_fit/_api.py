@@ -244,7 +244,7 @@ def fit(
         change of z and of the residuals, in the RMS norm). The step left at the end is
         measured and reported (``optimality``). rtol None: 1e-5, or 1e-6 for an elliptical
         section (whose cost is rougher in the parameters: its traced rule's kinks move with
-        them; at 1e-5 an elliptical fit was measured to stop 0.1 standard errors short).
+        them; at 1e-5 an elliptical fit ends about 0.1 standard errors from its optimum).
       cross_section: "circle" (default), "ellipse" (the equal-area ellipse
         ``Ellipse(aspect ** -0.5, aspect ** 0.5, rotation)`` at one unknown mounting rotation,
         plus the rows' ``Measurements.rotation``) or "random" (that ellipse in the random

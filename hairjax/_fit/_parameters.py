@@ -12,7 +12,7 @@ which has no rotation) is the equal-area ellipse ``Ellipse(aspect ** -0.5, aspec
 rotation)``: log-aspect is symmetric about the circle, and the rotation (period pi) enters
 only through the ellipse's axes. The map is two-to-one ((k, rho) and (1 / k, rho + pi / 2) are
 the same ellipse); results are reported in the canonical form aspect <= 1
-(:func:`hairjax._fit._result.canonical_shape`).
+(:func:`canonical_shape`).
 """
 
 from __future__ import annotations
@@ -159,3 +159,37 @@ def parameter_vector(num_channels, *, free, absorption, wavelengths, section="ci
         raise ValueError("free must name at least one parameter")
     basis = _melanin_basis(num_channels, wavelengths) if absorption == "melanin" else None
     return ParameterVector(absorption, num_channels, tuple(n for n in names if n in free), basis, section)
+
+
+def canonical_shape(phys, phys_jac):
+    """The fitted shape in its canonical form, in place: aspect = minor / major <= 1, the
+    rotation that of the major axis, in [-pi/2, pi/2) (the aspect k at rotation rho is the
+    aspect 1 / k at rho + pi / 2, and rho has period pi). The Jacobians follow the map."""
+    if "aspect" not in phys:
+        return
+    k = float(phys["aspect"])
+    if k > 1.0:
+        phys["aspect"] = np.asarray(1.0 / k)
+        phys_jac["aspect"] = -np.asarray(phys_jac["aspect"]) / (k * k)
+    if "rotation" in phys:
+        r = float(phys["rotation"]) + (0.5 * math.pi if k > 1.0 else 0.0)
+        phys["rotation"] = np.asarray(r - math.pi * math.floor(r / math.pi + 0.5))
+
+
+def canonical_z(spec, z_free):
+    """Free z vectors (S, nf) of starts with the shape in canonical form (z_aspect <= 0), and
+    the position of the rotation among the free entries (None without it), whose differences
+    are to be taken modulo pi."""
+    z = np.array(z_free, dtype=float)
+    free = list(spec.free_index)
+    at = {
+        name: free.index(spec.groups[name][0])
+        for name in ("aspect", "rotation")
+        if name in spec.groups and spec.groups[name][0] in free
+    }
+    if "aspect" in at:
+        flip = z[:, at["aspect"]] > 0
+        z[:, at["aspect"]] = -np.abs(z[:, at["aspect"]])
+        if "rotation" in at:
+            z[:, at["rotation"]] += np.where(flip, 0.5 * math.pi, 0.0)
+    return z, at.get("rotation")

@@ -11,7 +11,7 @@ from .._azimuthal import azimuthal_scale
 from .._cross_section import Circle, Ellipse
 from .._params import FIELDS, HairParams
 from .._thirdparty import result_names
-from ._parameters import MELANIN, PARAMETERS, SHAPE_PARAMETERS
+from ._parameters import MELANIN, PARAMETERS, SHAPE_PARAMETERS, canonical_shape, canonical_z
 
 
 @dataclasses.dataclass
@@ -217,40 +217,6 @@ _RELATIVE_LIMIT = {
 _ANGLE_LIMIT = {"alpha": math.radians(1.0), "rotation": math.radians(5.0)}
 
 
-def canonical_shape(phys, phys_jac):
-    """The fitted shape in its canonical form, in place: aspect = minor / major <= 1, the
-    rotation that of the major axis, in [-pi/2, pi/2) (the aspect k at rotation rho is the
-    aspect 1 / k at rho + pi / 2, and rho has period pi). The Jacobians follow the map."""
-    if "aspect" not in phys:
-        return
-    k = float(phys["aspect"])
-    if k > 1.0:
-        phys["aspect"] = np.asarray(1.0 / k)
-        phys_jac["aspect"] = -np.asarray(phys_jac["aspect"]) / (k * k)
-    if "rotation" in phys:
-        r = float(phys["rotation"]) + (0.5 * math.pi if k > 1.0 else 0.0)
-        phys["rotation"] = np.asarray(r - math.pi * math.floor(r / math.pi + 0.5))
-
-
-def _canonical_z(spec, z_free):
-    """Free z vectors (S, nf) of starts with the shape in canonical form (z_aspect <= 0), and
-    the position of the rotation among the free entries (None without it), whose differences
-    are to be taken modulo pi."""
-    z = np.array(z_free, dtype=float)
-    free = list(spec.free_index)
-    at = {
-        name: free.index(spec.groups[name][0])
-        for name in ("aspect", "rotation")
-        if name in spec.groups and spec.groups[name][0] in free
-    }
-    if "aspect" in at:
-        flip = z[:, at["aspect"]] > 0
-        z[:, at["aspect"]] = -np.abs(z[:, at["aspect"]])
-        if "rotation" in at:
-            z[:, at["rotation"]] += np.where(flip, 0.5 * math.pi, 0.0)
-    return z, at.get("rotation")
-
-
 def _assess(
     spec,
     phys,
@@ -422,7 +388,7 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
     # statistically equal cost: parameters apart by > 3 of their subsample standard errors.
     others = []
     costs = np.asarray(core.start_costs, float)
-    vals, rot_at = _canonical_z(spec, core.start_values)
+    vals, rot_at = canonical_z(spec, core.start_values)
     best = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
     sub_scale = math.sqrt(n_readings / max(int(core.sub_readings), 1))
     sd_sub = np.where(np.isfinite(sd) & (sd > 0), sd * sub_scale, np.inf)
