@@ -3,6 +3,7 @@
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _version
 
+from . import _compile
 from . import export as export
 from . import io as io
 from ._attenuation import attenuation as attenuation
@@ -53,3 +54,7 @@ try:
     __version__ = _version("hairjax")
 except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+unknown"
+
+# jax's persistent compilation cache, unless the process chose one or HAIRJAX_CACHE=off
+# (hairjax._compile.use_persistent_cache; docs/performance.md, "First use").
+_compile.use_persistent_cache()

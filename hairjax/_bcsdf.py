@@ -36,6 +36,7 @@ from ._azimuthal import (
     exit_offset,
     near_field_terms,
 )
+from ._compile import eager_compiled
 from ._cross_section import Circle, check_cross_section, over_orientations, section_rules
 from ._custom_types import BCSDFValue, Direction, Offset
 from ._directions import azimuth_direction, direction_inclination, relative_azimuth
@@ -190,6 +191,7 @@ def _check_closed(longitudinal, detector):
         )
 
 
+@eager_compiled
 def bcsdf(
     params: HairParams,
     wo: Direction,
@@ -262,6 +264,7 @@ def bcsdf(
     )
 
 
+@eager_compiled
 def bcsdf_value_and_grad(
     params: HairParams,
     wo: Direction,
@@ -326,6 +329,7 @@ def far_azimuthal_terms(eta, sigma_a, beta_n, sin_o, cos_o, phi, *, p_max, detec
     return [t[..., 0, :] for t in terms]
 
 
+@eager_compiled
 def bcsdf_far(
     params: HairParams,
     wo: Direction,

@@ -39,7 +39,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ._attenuation import path_factors
 from ._custom_types import RGB, Angle, Channels, PerChannel, Scalar
@@ -380,6 +379,8 @@ def _albedo_residual(sigma, args):
 def _solve_one_albedo(target, eta, theta, *, order, theta_order, tol, max_steps):
     """Scalar Newton for rho(sigma) = target from sigma = 0 (rho is convex and decreasing in
     sigma, so the iterates increase monotonically to the root without overshooting)."""
+    import optimistix as optx  # on first use: importing it costs ~0.1 s
+
     solution = optx.root_find(
         _albedo_residual,
         optx.Newton(rtol=tol, atol=tol),

@@ -5,7 +5,8 @@ exercises each one, so that a release of either library that moves them fails th
 message that names the function here, rather than somewhere deep in a fit or a check.
 
 - :func:`current_trace`: the trace JAX ops are recorded into now (``jax._src.core``), which
-  the deferred input checks compare against (:func:`hairjax._validate.deferred`).
+  the deferred input checks compare against (:func:`hairjax._validate.deferred`), and
+  :func:`is_eager`, whether that trace is the eager one (:func:`hairjax._compile.eager_compiled`).
 - :func:`result_code` and :func:`result_names`: optimistix's solver outcome as an integer
   array and the names of its codes (``RESULTS`` is an equinox enumeration whose items expose
   neither publicly); a fit carries the code through ``jit``, ``vmap`` and ``lax.map`` and
@@ -37,3 +38,14 @@ def result_names():
     import optimistix as optx
 
     return {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
+
+
+def is_eager() -> bool:
+    """Whether jax ops run eagerly now (no ``jit``, ``vmap``, ``grad`` or other trace is active);
+    False if this jax does not expose it (then eager calls stay op by op: slower, never wrong)."""
+    try:
+        from jax._src import core
+
+        return isinstance(core.trace_ctx.trace, core.EvalTrace)
+    except (ImportError, AttributeError):
+        return False

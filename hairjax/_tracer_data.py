@@ -37,7 +37,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import i0e
 
 from ._cross_section import Circle, check_cross_section
 from ._params import HairParams, validate_params
@@ -95,6 +94,8 @@ def _mp(p, beta_m, alpha, theta_i, theta_o, *, tilt=True):
     ``tilt``: the residual lobe), with the lobe variances v_0 (1, 1/4, 4, 4, ...) (log-space Bessel)."""
     v = _longitudinal_variance(beta_m) * ((1.0, 0.25)[p] if p < 2 else 4.0)
     t_o = theta_o + ((-2.0, 1.0, 4.0)[p] * alpha if (p < 3 and tilt) else 0.0)
+    from scipy.special import i0e  # on first use: importing scipy.special costs ~0.1 s
+
     x = np.cos(theta_i) * np.abs(np.cos(t_o)) / v
     return np.exp(
         -math.log(v)

@@ -88,15 +88,10 @@ class Progress:
 def _setup_jax():
     import jax
 
+    from ._compile import use_persistent_cache
+
     jax.config.update("jax_enable_x64", True)
-    cache = os.environ.get("HAIRJAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "hairjax", "jax"))
-    if cache and cache.lower() not in ("off", "0", "none", "false"):
-        try:
-            os.makedirs(cache, exist_ok=True)
-            jax.config.update("jax_compilation_cache_dir", cache)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        except OSError:
-            pass  # a read-only home: run without the cache
+    use_persistent_cache()
 
 
 # --- Argument helpers -----------------------------------------------------------------------

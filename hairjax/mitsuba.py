@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 
 import drjit as dr
 import jax
@@ -48,6 +47,7 @@ import numpy as np
 from . import compat
 from ._bcsdf import bcsdf
 from ._color import sigma_a_from_melanin
+from ._compile import use_persistent_cache
 from ._cross_section import Circle, Ellipse
 from ._params import HairParams
 from ._sampling import pdf as _pdf
@@ -75,22 +75,14 @@ _EXT_IOR_AIR = 1.000277  # Mitsuba's default ext_ior
 def enable(*, cache=True):
     """Switch off Dr.Jit's symbolic loops and calls, so that the plugin's methods see values.
 
-    ``cache``: if JAX has no persistent compilation cache yet, use hairjax's (the directory in
-    ``HAIRJAX_CACHE``, default ~/.cache/hairjax/jax, as ``hairjax`` the command does), so that
+    ``cache``: if JAX has no persistent compilation cache yet, use hairjax's
+    (:func:`hairjax._compile.use_persistent_cache`, as ``import hairjax`` already does), so that
     the plugin's programs (one per wavefront size bucket, seconds each) compile once per machine.
     """
     dr.set_flag(dr.JitFlag.SymbolicLoops, False)
     dr.set_flag(dr.JitFlag.SymbolicCalls, False)
-    if cache and not jax.config.jax_compilation_cache_dir:
-        directory = os.environ.get(
-            "HAIRJAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "hairjax", "jax")
-        )
-        if directory.lower() not in ("off", "0", "none", "false"):
-            try:
-                os.makedirs(directory, exist_ok=True)
-                jax.config.update("jax_compilation_cache_dir", directory)
-            except OSError:
-                pass  # a read-only home: compile in every process
+    if cache:
+        use_persistent_cache()
 
 
 def _to_hairjax(x, y, z):

@@ -40,3 +40,21 @@ def test_jax_current_trace():
     inner = []
     jax.jit(lambda x: inner.append(_thirdparty.current_trace()) or x)(1.0)
     assert inner[0] is not None and inner[0] is not outer
+
+
+def test_jax_is_eager():
+    """is_eager() is True at top level and False under jit, vmap and grad (what the eager
+    drivers' dispatch relies on; False everywhere would silently make every eager call op by op)."""
+    assert _thirdparty.is_eager(), (
+        "jax._src.core.EvalTrace moved: hairjax._thirdparty.is_eager needs updating"
+    )
+    seen = []
+
+    def probe(x):
+        seen.append(_thirdparty.is_eager())
+        return x
+
+    jax.jit(probe)(1.0)
+    jax.vmap(probe)(jnp.ones(2))
+    jax.grad(probe)(1.0)
+    assert seen == [False, False, False], seen

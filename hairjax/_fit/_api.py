@@ -10,7 +10,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from .._azimuthal import DETECTORS
 from .._cross_section import ORIENTATIONS
@@ -391,6 +390,8 @@ def fit_solve(problem: FitProblem, init, **kwargs):
 
 @eqx.filter_jit
 def _fit_solve_jit(problem, z_start, cfg):
+    import optimistix as optx  # on first use: importing it costs ~0.1 s
+
     spec = cfg.spec
     z0 = z_start
     if cfg.init_scale:

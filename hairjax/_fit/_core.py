@@ -8,7 +8,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ._layout import FitProblem, subsample
 from ._parameters import ParameterVector
@@ -67,6 +66,8 @@ class FitSettings(eqx.Module):
 
 def fit_core(problem: FitProblem, z_start, cfg: FitSettings) -> CoreOutcome:
     """Screen, solve from every start, pick the best; all in JAX (vmappable over problems)."""
+    import optimistix as optx  # on first use: importing it costs ~0.1 s
+
     spec = cfg.spec
     dtype = problem.value.dtype
     g = spec.groups

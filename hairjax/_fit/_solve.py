@@ -8,9 +8,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from .._cross_section import ORIENTATIONS
 from .._thirdparty import result_code
@@ -97,6 +95,9 @@ def residual(z_free, args):
 
 
 def _make_solver(solver, rtol, atol):
+    import lineax as lx  # lineax and optimistix on first use: importing them costs ~0.1 s
+    import optimistix as optx
+
     # The RMS norm in the termination test: with optimistix's default max norm every one of
     # thousands of residuals must stop moving to atol + rtol |r_k|, which near zero residuals
     # only happens after the trust region has shrunk through rounding noise (~15 wasted steps).
@@ -172,6 +173,8 @@ def solve(
     state (its linearisation at the last accepted point), so that they cost neither a new
     evaluation nor a second compiled copy of the Jacobian.
     """
+    import optimistix as optx  # on first use: importing it costs ~0.1 s
+
     nf = z0_free.shape[-1]
     c = _residual_scale(problem, nf, curvature)
     args = (problem, z_fixed, spec, opts, c)
