@@ -101,7 +101,7 @@ GRADIENTS = ("autodiff", "closed")
 CLOSED_MODEL = ("exact", "logistic")  # (longitudinal, detector) the closed-form adjoint is written for
 
 
-def _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual):
+def near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual):
     """The near-field kernel on angles (unvalidated): plain JAX, every autodiff mode."""
     m = longitudinal_terms(
         params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
@@ -131,7 +131,7 @@ def over_section(section, params, wo, arrays, evaluate):
 def _near_field_traced(
     params, wo, sin_o, cos_o, sin_i, cos_i, phi, h, section, p_max, longitudinal, detector, residual
 ):
-    """The near field of a traced (elliptical) section: the lobes of :func:`_near_field`, with
+    """The near field of a traced (elliptical) section: the lobes of :func:`near_field`, with
     A_p and the exit directions from the exact 2D trace (docs/cross_sections.md §3)."""
     m = longitudinal_terms(
         params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
@@ -152,8 +152,8 @@ def _near_field_traced(
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
 def _near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
-    """:func:`_near_field` (exact lobe, logistic detector) whose reverse mode is the closed-form adjoint."""
-    return _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, *CLOSED_MODEL, residual)
+    """:func:`near_field` (exact lobe, logistic detector) whose reverse mode is the closed-form adjoint."""
+    return near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, *CLOSED_MODEL, residual)
 
 
 def _near_field_closed_fwd(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual):
@@ -162,7 +162,7 @@ def _near_field_closed_fwd(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, re
     geometry_perturbed = any(
         x.perturbed for x in jax.tree.leaves((sin_o, cos_o, sin_i, cos_i, phi, h), is_leaf=_is_primal)
     )
-    out = _near_field(*values, p_max, *CLOSED_MODEL, residual)
+    out = near_field(*values, p_max, *CLOSED_MODEL, residual)
     # Whether the angles need cotangents, as a static shape (residuals must be arrays).
     return out, (values, jnp.zeros((int(geometry_perturbed),)))
 
@@ -172,7 +172,7 @@ def _near_field_closed_bwd(p_max, residual, res, g):
     _, d_params = value_and_param_vjp(params, *angles, g, p_max=p_max, residual=residual)
     if need.shape[0] == 0:
         return (d_params,) + (None,) * len(angles)
-    _, vjp = jax.vjp(lambda *a: _near_field(params, *a, p_max, *CLOSED_MODEL, residual), *angles)
+    _, vjp = jax.vjp(lambda *a: near_field(params, *a, p_max, *CLOSED_MODEL, residual), *angles)
     return (d_params, *vjp(g))
 
 
@@ -259,7 +259,7 @@ def bcsdf(
         _check_closed(longitudinal, detector)
         return checked(_near_field_closed(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, residual), rules)
     return checked(
-        _near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual),
+        near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, p_max, longitudinal, detector, residual),
         rules,
     )
 

@@ -22,10 +22,13 @@ alpha != 0 and are not reproduced here.
 
 import jax.numpy as jnp
 
-from ._bcsdf import attenuated_azimuthal_terms, lobe_sum
-from ._longitudinal import cos_from_sin, longitudinal_terms
-from ._params import HairParams, validate_params
-from ._safe import safe_asin, safe_atan2, safe_div, safe_sqrt
+from ._azimuthal import Azimuth
+from ._bcsdf import near_field
+from ._compile import eager_compiled
+from ._directions import relative_azimuth
+from ._longitudinal import cos_from_sin
+from ._params import HairParams, params_rules, validate_params
+from ._safe import safe_atan2, safe_div, safe_sqrt
 from ._sampling import (
     choose_lobe,
     direction_from_angles,
@@ -33,7 +36,15 @@ from ._sampling import (
     mixture_terms,
     sample_lobe,
 )
-from ._validate import check_direction, check_h, check_unit_interval, choice_option
+from ._validate import (
+    check_direction,
+    check_h,
+    check_unit_interval,
+    checked,
+    choice_option,
+    direction_rule,
+    h_rule,
+)
 
 PBRT_P_MAX = 3
 PBRT_BESSEL = ("exact", "pbrt")
@@ -54,6 +65,9 @@ def _divide_by_abs_cos(bracket, w):
 def peer_angles(w):
     """sin(theta), cos(theta), phi as pbrt and Mitsuba compute them (pbrt's frame, x along the fiber).
 
+    (Unused results cost nothing under ``jit``: the functions below read sin and cos only, and
+    take phi_i - phi_o from the components, :func:`_pbrt_angles`.)
+
     cos(theta) = SafeSqrt(1 - sin^2 theta) and phi = atan2(w.z, w.y), as in pbrt-v3's f, Pdf
     and Sample_f and Mitsuba's eval, so that directions that are not unit to the last bit (the
     table's 9-digit values) give the peers' numbers; :func:`hairjax.bcsdf` may compute
@@ -64,24 +78,30 @@ def peer_angles(w):
 
 
 def _bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, *, bessel):
-    """The cosine-weighted bracket of :func:`hairjax.bcsdf` (p_max = 3) from angles."""
-    m = longitudinal_terms(
-        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=PBRT_P_MAX, longitudinal=bessel
-    )
-    an = attenuated_azimuthal_terms(
-        params.eta, params.sigma_a, params.beta_n, sin_o, cos_o, phi, h, p_max=PBRT_P_MAX, detector="logistic"
-    )
-    return lobe_sum(m, an, True)
+    """The cosine-weighted bracket of :func:`hairjax.bcsdf` (p_max = 3) from angles: the same
+    near-field kernel (:func:`hairjax._bcsdf.near_field`), in the peers' angles."""
+    return near_field(params, sin_o, cos_o, sin_i, cos_i, phi, h, PBRT_P_MAX, bessel, "logistic", True)
+
+
+def _input_rules(params, h=None, **directions):
+    """The rules of every input (applied once, to the result: :func:`hairjax._validate.checked`)."""
+    rules = params_rules(params) + [direction_rule(w, name) for name, w in directions.items()]
+    return rules + ([] if h is None else [h_rule(h)])
 
 
 def _pbrt_angles(params, wo, wi, h):
-    params = validate_params(params)
-    wo, wi, h = check_direction(wo, "wo"), check_direction(wi, "wi"), check_h(h)
-    sin_o, cos_o, phi_o = peer_angles(wo)
-    sin_i, cos_i, phi_i = peer_angles(wi)
-    return params, wi, h, sin_o, cos_o, sin_i, cos_i, phi_i - phi_o
+    """The rules of every input, and the angles as pbrt computes them: sin and cos theta by
+    :func:`peer_angles`, and e^{i (phi_i - phi_o)} from the directions' (y, z) components
+    (:func:`hairjax._directions.relative_azimuth`), which is cos and sin of pbrt's
+    atan2(wi.z, wi.y) - atan2(wo.z, wo.y) without taking an angle."""
+    wo, wi, h = jnp.asarray(wo), jnp.asarray(wi), jnp.asarray(h)
+    rules = _input_rules(params, h, wo=wo, wi=wi)
+    sin_o, cos_o, _ = peer_angles(wo)
+    sin_i, cos_i, _ = peer_angles(wi)
+    return rules, wi, h, sin_o, cos_o, sin_i, cos_i, relative_azimuth(wo, wi)
 
 
+@eager_compiled
 def pbrt_f(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
     """pbrt-v3's ``HairBSDF::f(wo, wi)``, shape (..., C).
 
@@ -97,10 +117,12 @@ def pbrt_f(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
         asymptotic log I0, to reproduce pbrt's numbers).
     """
     _check_bessel(bessel, PBRT_BESSEL)
-    params, wi, h, sin_o, cos_o, sin_i, cos_i, phi = _pbrt_angles(params, wo, wi, h)
-    return _divide_by_abs_cos(_bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, bessel=bessel), wi)
+    rules, wi, h, sin_o, cos_o, sin_i, cos_i, phi = _pbrt_angles(params, wo, wi, h)
+    bracket = _bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, bessel=bessel)
+    return checked(_divide_by_abs_cos(bracket, wi), rules)
 
 
+@eager_compiled
 def pbrt_pdf(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
     """pbrt-v3's ``HairBSDF::Pdf(wo, wi)``, shape (...).
 
@@ -110,7 +132,7 @@ def pbrt_pdf(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
     Arguments as :func:`pbrt_f`.
     """
     _check_bessel(bessel, PBRT_BESSEL)
-    params, _, h, sin_o, cos_o, sin_i, cos_i, phi = _pbrt_angles(params, wo, wi, h)
+    rules, _, h, sin_o, cos_o, sin_i, cos_i, phi = _pbrt_angles(params, wo, wi, h)
     density, _ = mixture_terms(
         params,
         sin_o,
@@ -123,7 +145,7 @@ def pbrt_pdf(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
         longitudinal=bessel,
         pdf_longitudinal=bessel,
     )
-    return density
+    return checked(density, rules)
 
 
 def _compact_1_by_1(x):
@@ -151,6 +173,7 @@ def demux_float(f):
     return even, odd
 
 
+@eager_compiled
 def pbrt_sample_f(params: HairParams, wo, h, u2, *, bessel: str = "exact"):
     """pbrt-v3's ``HairBSDF::Sample_f(wo, u2)``, step for step: returns (wi, f, pdf).
 
@@ -202,10 +225,14 @@ def pbrt_sample_f(params: HairParams, wo, h, u2, *, bessel: str = "exact"):
 
 
 def mitsuba_frame_to_pbrt(w):
-    """Mitsuba's local frame (y along the fiber) -> pbrt's (x along the fiber): swap x and y."""
-    return w[..., jnp.array([1, 0, 2])]
+    """Mitsuba's local frame (y along the fiber) -> pbrt's (x along the fiber): swap x and y.
+
+    Written as a stack of the components, which XLA fuses into its consumers, rather than as an
+    index array, which is a gather of its own."""
+    return jnp.stack([w[..., 1], w[..., 0], w[..., 2]], axis=-1)
 
 
+@eager_compiled
 def mitsuba_eval(params: HairParams, wi, wo, *, bessel: str = "exact"):
     """Mitsuba 3 ``hair`` BSDF ``eval(ctx, si, wo)`` with si.wi = ``wi``, shape (..., C).
 
@@ -217,7 +244,7 @@ def mitsuba_eval(params: HairParams, wi, wo, *, bessel: str = "exact"):
     Phi(p) = 2 p gamma_t - 2 gamma_i + p pi. For wi.z < 0 that gamma_i is not asin(h)
     (|gamma_i| > pi/2): the azimuthal lobes then shift by 2 (asin(h) - gamma_i), the same
     for every p, which is reproduced by evaluating the shared kernels at
-    phi + 2 (gamma_i - asin(h)).
+    phi + 2 (gamma_i - asin(h)), a rotation of e^{i phi} (no angle is taken).
 
     Args:
       params: :class:`HairParams` (Mitsuba's ``scale_tilt`` in degrees is
@@ -230,16 +257,25 @@ def mitsuba_eval(params: HairParams, wi, wo, *, bessel: str = "exact"):
     where the 1 / (1 + e^{pi/s}) normaliser overflows float32 (docs/stability.md).
     """
     _check_bessel(bessel, MITSUBA_BESSEL)
-    params = validate_params(params)
-    wi, wo = check_direction(wi, "wi"), check_direction(wo, "wo")
-    sin_o, cos_o, phi_o = peer_angles(mitsuba_frame_to_pbrt(wi))
-    sin_i, cos_i, phi_i = peer_angles(mitsuba_frame_to_pbrt(wo))
+    wi, wo = jnp.asarray(wi), jnp.asarray(wo)
+    rules = _input_rules(params, wi=wi, wo=wo)
+    wo_pbrt, wi_pbrt = mitsuba_frame_to_pbrt(wi), mitsuba_frame_to_pbrt(wo)
+    sin_o, cos_o, _ = peer_angles(wo_pbrt)
+    sin_i, cos_i, _ = peer_angles(wi_pbrt)
 
-    # h and gamma_i from the viewer direction, as Mitsuba's eval computes them.
+    # h from the viewer direction, as Mitsuba's eval computes it.
     x, z = wi[..., 0], wi[..., 2]
     proj = safe_sqrt(x * x + z * z)
     h = jnp.clip(safe_div(-x, proj), -1.0, 1.0)
-    gamma_i = safe_atan2(-x, z)
-    phi = phi_i - phi_o + 2.0 * (gamma_i - safe_asin(h))
+    # For wi.z < 0 Mitsuba's gamma_i = atan2(-x, z) is +-pi - asin(h), so its lobes sit at
+    # phi + 2 (gamma_i - asin h) = phi - 4 asin(h) (mod 2 pi): e^{i phi} times
+    # e^{-4 i asin h} = (cos - i sin)^4 of asin h, with cos = |z| / |(x, z)| and sin = h.
+    # Elsewhere gamma_i = asin(h) and nothing turns.
+    c = jnp.where(z < 0, safe_div(jnp.abs(z), proj), 1.0)
+    s = jnp.where(z < 0, h, 0.0)
+    q_re, q_im = c * c - s * s, -2.0 * c * s  # (c - i s)^2
+    q_re, q_im = q_re * q_re - q_im * q_im, 2.0 * q_re * q_im  # squared again
+    azimuth = relative_azimuth(wo_pbrt, wi_pbrt)
+    phi = Azimuth(azimuth.re * q_re - azimuth.im * q_im, azimuth.re * q_im + azimuth.im * q_re)
 
-    return _bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, bessel=bessel)
+    return checked(_bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, bessel=bessel), rules)
