@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -133,9 +132,6 @@ def scan_geometry(
     return {k: v[keep] for k, v in g.items()}
 
 
-_far_jit = eqx.filter_jit(bcsdf_far)
-
-
 def _sample_section(cross_section, geometry, sl):
     """The section of the samples ``sl``, with the rig's rotation added ((n, 1) rotations)."""
     if isinstance(cross_section, Circle) or cross_section.random_orientation or "rotation" not in geometry:
@@ -176,7 +172,7 @@ def model_values(
         sl = np.arange(start, start + chunk) % n
         wo = offset_directions(to[sl], po[sl], r, psi)
         wi = np.broadcast_to(np.asarray(direction(ti[sl], pi_[sl]))[:, None, :], wo.shape)
-        f = _far_jit(
+        f = bcsdf_far(  # one compiled program per chunk shape (hairjax._compile.eager_compiled)
             params,
             jnp.asarray(wo, dtype),
             jnp.asarray(wi, dtype),

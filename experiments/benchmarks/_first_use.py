@@ -100,9 +100,10 @@ def measure(repeats=3, mitsuba=True, demo=True):
         _cold_and_warm(lambda home: _run(HAIRJAX_FIRST, home), repeats)
     )
     if mitsuba:
-        rows["Mitsuba import + first hair eval, empty caches"], rows["Mitsuba import + first hair eval, warm"] = (
-            _cold_and_warm(lambda home: _run(MITSUBA_FIRST, home), repeats)
-        )
+        (
+            rows["Mitsuba import + first hair eval, empty caches"],
+            rows["Mitsuba import + first hair eval, warm"],
+        ) = _cold_and_warm(lambda home: _run(MITSUBA_FIRST, home), repeats)
     if demo:
         rows["hairjax demo, empty caches"], rows["hairjax demo, warm cache"] = _cold_and_warm(_demo, 1)
     unit = rows.get("Mitsuba import + first hair eval, empty caches", {}).get("total_s")
@@ -112,7 +113,9 @@ def measure(repeats=3, mitsuba=True, demo=True):
             rows["hairjax import + first bcsdf, empty caches"]["total_s"] / unit
         )
         if demo:
-            ratios["cold demo / Mitsuba first eval (target <= 20)"] = rows["hairjax demo, empty caches"]["total_s"] / unit
+            ratios["cold demo / Mitsuba first eval (target <= 20)"] = (
+                rows["hairjax demo, empty caches"]["total_s"] / unit
+            )
     return rows, ratios
 
 

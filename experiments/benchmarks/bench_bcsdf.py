@@ -11,6 +11,8 @@ Run by hand (nothing here is asserted in a test)::
     python experiments/benchmarks/bench_bcsdf.py --wide           # XLA_FLAGS=--xla_cpu_prefer_vector_width=512
     python experiments/benchmarks/bench_bcsdf.py --n 1000000 --no-far --no-numpy --dtypes float32 --interleaved 20
                                                                   # + the target ratios from alternating rounds
+    python experiments/benchmarks/bench_bcsdf.py --n 100000 --no-far --no-numpy --dtypes float32 --reps 1 --first-use 3
+                                                                  # + first value in fresh processes, empty caches
 
 Rows (ns per evaluation = time / N; one evaluation = one direction pair, all 3 RGB channels):
   hairjax bcsdf (near field, h from the Mitsuba frame) forward and gradient w.r.t. all five
@@ -79,6 +81,14 @@ ap.add_argument(
     "(fastest of 3 calls each) and print the three target ratios per round (robust to the host's load drifting "
     "between the rows)",
 )
+ap.add_argument(
+    "--first-use",
+    type=int,
+    default=0,
+    metavar="RUNS",
+    help="also time the first value in fresh processes with empty caches (hairjax, Mitsuba, `hairjax demo`), "
+    "the fastest of RUNS (_first_use.py)",
+)
 args = ap.parse_args()
 if args.wide:
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_prefer_vector_width=512").strip()
@@ -94,6 +104,7 @@ import hairjax  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "..", "tests"))
+import _first_use  # noqa: E402
 import _results  # noqa: E402
 import numpy_baseline  # noqa: E402
 
@@ -370,16 +381,23 @@ def bench_mitsuba(wi_m, wo_m, n, reps, rows):
 
 
 def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
-    """The three targets from ``rounds`` rounds that time Mitsuba and hairjax (float32, the library's
-    chunked drivers) one after the other, the order alternating, so that the host's load drifts
-    over both sides of each ratio alike. Prints, per target, the median of the per-round ratios,
+    """The speed targets from ``rounds`` rounds that time Mitsuba and hairjax (float32: the
+    library's chunked drivers, and ``bcsdf``, its autodiff gradient and ``compat.mitsuba_eval``
+    in one call of a user's own ``jax.jit``) one after the other, the order alternating, so
+    that the host's load drifts over both sides of each ratio alike. Prints, per target, the median of the per-round ratios,
     the rounds that meet it, and the ratio of the fastest times. A round's time for each call is
     the fastest of three calls in a row."""
     import drjit as dr
 
     params = hair_params("float32")
     wo_j, wi_j, h_j = (jnp.asarray(x, "float32") for x in (wo, wi, h))
+    wim, wom = jnp.asarray(wi_m, "float32"), jnp.asarray(wo_m, "float32")
     forward = hairjax.chunked(hairjax.bcsdf)
+    one_call = jax.jit(hairjax.bcsdf)  # a user's own jit, default options
+    one_grad = jax.jit(jax.grad(_sum_loss))
+    compat_fn = lambda prm, a, b: compat.mitsuba_eval(prm, a, b)  # noqa: E731
+    compat_call = jax.jit(compat_fn)
+    compat_chunked = hairjax.chunked(compat_fn)
     with peers._variant("llvm_ad_rgb") as mi:
         # Two plugin instances: after the gradient call its parameters carry AD state, and
         # the same instance's eval is then slower (12.7-13.5 against 9.4-10 ns per pair here).
@@ -392,6 +410,10 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
             "hairjax grad": lambda: jax.block_until_ready(
                 hairjax.chunked_value_and_grad(_sum_loss_closed, params, wo_j, wi_j, h_j)
             ),
+            "jit(bcsdf)": lambda: one_call(params, wo_j, wi_j, h_j).block_until_ready(),
+            "jit(grad(sum bcsdf))": lambda: jax.block_until_ready(one_grad(params, wo_j, wi_j, h_j)),
+            "jit(compat)": lambda: compat_call(params, wim, wom).block_until_ready(),
+            "chunked(compat)": lambda: compat_chunked(params, wim, wom).block_until_ready(),
         }
         for f in calls.values():
             f()  # warm-up (compiles)
@@ -415,9 +437,13 @@ def interleaved_targets(wi_m, wo_m, wo, wi, h, n, rounds):
         + ", ".join(f"{k} {v:.1f}" for k, v in alone.items())
     )
     targets = (
-        ("forward / Mitsuba", ts["hairjax forward"], ts["mitsuba forward"], 2.0),
+        ("chunked forward / Mitsuba", ts["hairjax forward"], ts["mitsuba forward"], 1.5),
         ("closed grad / Mitsuba grad", ts["hairjax grad"], ts["mitsuba grad"], 0.4),
         ("closed grad / forward", ts["hairjax grad"], ts["hairjax forward"], 3.0),
+        ("jit(bcsdf) / Mitsuba", ts["jit(bcsdf)"], ts["mitsuba forward"], 1.5),
+        ("jit(grad) / jit(bcsdf)", ts["jit(grad(sum bcsdf))"], ts["jit(bcsdf)"], 3.0),
+        ("jit(compat) / Mitsuba", ts["jit(compat)"], ts["mitsuba forward"], 1.8),
+        ("chunked(compat) / Mitsuba", ts["chunked(compat)"], ts["mitsuba forward"], 1.8),
     )
     summary = {}
     for name, a, b, target in targets:
@@ -539,6 +565,10 @@ def main():
             print(f"  NumPy float32 forward / Mitsuba = {npy['float32'][0] / mit[0]:.1f}")
     if args.interleaved and HAVE_MITSUBA:
         record["interleaved"] = interleaved_targets(wi_m, wo_m, wo, wi, h, n, args.interleaved)
+    if args.first_use:
+        rows_first, ratios_first = _first_use.measure(args.first_use, mitsuba=HAVE_MITSUBA)
+        _first_use.report(rows_first, ratios_first)
+        record["first_use"] = {"rows": rows_first, "ratios": ratios_first}
     _results.write(__file__, record)
 
 
