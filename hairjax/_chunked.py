@@ -32,7 +32,10 @@ GRADIENT_BLOCK, GRADIENT_BLOCKS = _tuning.GRADIENT_BLOCK, _tuning.GRADIENT_BLOCK
 
 
 def _default_chunk(float32_chunk, arrays):
-    """``float32_chunk`` scaled down by the widest floating dtype among ``arrays`` (as jit will see them)."""
+    """``float32_chunk`` scaled down by the widest floating dtype among ``arrays`` (as jit will see
+    them), on CPU; elsewhere the whole batch in one call (the sizes are tuned to a CPU's caches)."""
+    if jax.default_backend() != "cpu":
+        return 1 << 62
     dtypes = [
         jax.dtypes.canonicalize_dtype(a.dtype if hasattr(a, "dtype") else np.asarray(a).dtype) for a in arrays
     ]
@@ -184,7 +187,7 @@ def chunked(fn, *, chunk=None, blocks=None, compiler_options=None):
     Returns a function of ``(params, *arrays)`` whose result equals ``fn(params, *arrays)``:
     chunks of ``chunk`` samples (the last one shorter, compiled once more) are evaluated by
     one jitted call each and concatenated. ``chunk=None``: 2^18 pairs in float32, 2^17 in
-    float64 (:mod:`hairjax._tuning`).
+    float64 (:mod:`hairjax._tuning`) on CPU, the whole batch in one call on other backends.
     ``blocks``: each call evaluates ``fn`` on this many independent consecutive sub-blocks of
     its chunk; ``None``: on CPU one per 2^16 samples, at most 4 (so that both cores stay busy;
     module doc), elsewhere 1. ``compiler_options``: the XLA options of the compiled calls;
@@ -216,7 +219,8 @@ def chunked_value_and_grad(loss, params, *arrays, chunk=None, blocks=None, compi
     ``jnp.sum(w * (hairjax.bcsdf(p, wo, wi, h) - target) ** 2)`` with w and target among the
     arrays), so that the total is the sum over chunks. Returns ``(value, grad)`` as
     ``jax.value_and_grad(loss)(params, *arrays)`` would, with ``grad`` shaped like ``params``.
-    ``chunk=None``: 2^16 samples in float32, 2^15 in float64. ``blocks``: each call sums the
+    ``chunk=None``: 2^16 samples in float32, 2^15 in float64 on CPU, all in one call on other
+    backends. ``blocks``: each call sums the
     value and gradient of this many independent consecutive sub-blocks of its chunk;
     ``None``: on CPU one per 2^15 samples (2^14 in float64), at most 2, elsewhere 1.
     ``compiler_options`` as for :func:`chunked`.

@@ -149,13 +149,8 @@ def default_sigma(value):
     return 0.01 * np.abs(value) + 1e-3 * np.where(peak > 0, peak, 1.0)
 
 
-# One compiled program per shape rather than a dozen eagerly dispatched ops, each compiled on
-# its first use (docs/performance.md, "First use").
-_direction_angles = jax.jit(direction_angles)
-
-
 def _angles(w):
-    return tuple(np.asarray(x) for x in _direction_angles(jnp.asarray(w)))
+    return tuple(np.asarray(x) for x in direction_angles(jnp.asarray(w)))
 
 
 def _geometry(index, wo, wi, rotation, dtype):
