@@ -12,8 +12,14 @@ sigma_a = c_eu (0.419, 0.697, 1.37) with c_eu = 0.3 (blond), 1.3 (brown), 8 (bla
 smooth (beta_m, beta_n) = (0.1, 0.2) and rough (0.5, 0.6) fibers: 6 sets.
 Directions: 512 pairs uniform on the sphere (seed 0), h uniform in [-1, 1] for the near field.
 
-Writes docs/figures/pareto_far.png, pareto_near.png and pareto_table.md, and the raw figures
-with the machine to experiments/benchmarks/results/pareto.json. Run::
+Elliptical section: the equal-area ellipse of aspect 0.7 at 30 deg, every variant scored
+against that ellipse's own reference (far field ``azimuthal="reference"``, near field the exact
+trace, both float64), including the circle of equal area and Marschner 2003's eta* root sum
+as cheaper stand-ins for it.
+
+Writes docs/figures/pareto_far.png, pareto_near.png, pareto_far_ellipse.png,
+pareto_near_ellipse.png and pareto_table.md, and the raw figures with the machine to
+experiments/benchmarks/results/pareto.json. Run::
 
     python experiments/pareto.py
 """
@@ -62,6 +68,30 @@ def far_variants():
     return v
 
 
+ASPECT, ROTATION = 0.7, math.radians(30.0)
+ELLIPSE = hairjax.Ellipse(ASPECT**-0.5, ASPECT**0.5, ROTATION)
+
+
+def far_ellipse_variants():
+    """The equal-area ellipse (aspect 0.7 at 30 deg), against its own reference; and what the
+    cheaper models of it cost: the circle of equal area, Marschner 2003's eta* root sum."""
+    v = {}
+    for order in (16, 32, 64, 128, 256, 512):
+        for dt in ("float32", "float64"):
+            v[f"ellipse quadrature {order} {dt}"] = (dict(order=order, cross_section=ELLIPSE), dt)
+    v["circle of equal area, quadrature 64"] = (dict(order=64), "float64")
+    v["marschner eta* (exact roots)"] = (dict(azimuthal="marschner", cross_section=ELLIPSE), "float64")
+    return v
+
+
+def near_ellipse_variants():
+    v = {}
+    for dt in ("float32", "float64"):
+        v[f"ellipse exact {dt}"] = (dict(cross_section=ELLIPSE), dt)
+        v[f"circle of equal area {dt}"] = ({}, dt)
+    return v
+
+
 def near_variants():
     v = {}
     for dt in ("float32", "float64"):
@@ -93,9 +123,12 @@ def fn_for(field, kw):
     return jax.jit(lambda p, a, b, c: hairjax.bcsdf(p, a, b, c, **kw))
 
 
-def measure(field, variants):
+def measure(field, variants, section=None):
+    """Error against the reference of ``section`` (None: the circle) and time of every variant."""
     wo, wi, h = pairs(512, 0)
     ref_kw = dict(azimuthal="reference") if field == "far" else {}
+    if section is not None:
+        ref_kw["cross_section"] = section
     ref_fn = fn_for(field, ref_kw)
     refs = {
         k: np.asarray(ref_fn(params(d, jnp.float64), jnp.asarray(wo), jnp.asarray(wi), jnp.asarray(h)))
@@ -138,7 +171,7 @@ def pareto_front(rows):
     return sorted(front, key=lambda i: rows[i][3])
 
 
-def plot(field, rows, path):
+def plot(field, rows, path, section=None):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -162,7 +195,9 @@ def plot(field, rows, path):
     ax.set_yscale("log")
     ax.set_xlabel("time per evaluation [ns] (2-core CPU, jit, 2^15 pairs)")
     ax.set_ylabel("max relative error vs reference (floor 1e-3)")
-    ax.set_title(f"hairjax {'bcsdf_far' if field == 'far' else 'bcsdf (near field)'}: error vs time")
+    what = f"{'bcsdf_far' if field == 'far' else 'bcsdf (near field)'}"
+    where = "" if section is None else f", ellipse aspect {ASPECT} at {math.degrees(ROTATION):.0f} deg"
+    ax.set_title(f"hairjax {what}{where}: error vs time")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -172,16 +207,23 @@ def plot(field, rows, path):
 def main():
     os.makedirs(FIG, exist_ok=True)
     lines, record = [], {}
-    for field, variants in (("far", far_variants()), ("near", near_variants())):
-        rows = measure(field, variants)
-        plot(field, rows, os.path.join(FIG, f"pareto_{field}.png"))
+    ellipse = f"elliptical section (aspect {ASPECT} at {math.degrees(ROTATION):.0f} deg)"
+    runs = (
+        ("far", "far", "far field", far_variants(), None),
+        ("near", "near", "near field", near_variants(), None),
+        ("far_ellipse", "far", f"far field, {ellipse}", far_ellipse_variants(), ELLIPSE),
+        ("near_ellipse", "near", f"near field, {ellipse}", near_ellipse_variants(), ELLIPSE),
+    )
+    for run, field, heading, variants, section in runs:
+        rows = measure(field, variants, section)
+        plot(field, rows, os.path.join(FIG, f"pareto_{run}.png"), section)
         front = set(pareto_front(rows))
-        record[field] = [
+        record[run] = [
             {"variant": name, "max_error": e, "median_error": m, "ns_per_eval": t, "pareto": i in front}
             for i, (name, e, m, t) in enumerate(rows)
         ]
         lines += [
-            f"\n### {field} field\n",
+            f"\n### {heading}\n",
             "| variant | max error | median error | ns/eval | Pareto |",
             "|---|---|---|---|---|",
         ]

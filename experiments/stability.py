@@ -7,7 +7,8 @@ error against the high-accuracy reference exceeds 1e-2:
     err = max over channels and probe directions of |f - f_ref| / max(|f_ref|, 1e-3),
 
 f_ref = the same lobes in float64 with the exact Bessel function (near field: ``bcsdf``
-defaults in float64; far field: ``bcsdf_far(azimuthal="reference")`` in float64). The floor
+defaults in float64; far field: ``bcsdf_far(azimuthal="reference")`` in float64; for the
+elliptical methods both with the same ``Ellipse``). The floor
 1e-3 is about 1 % of the uniform bracket 1/(4 pi), so near-zero values (dark hair, off-lobe)
 do not count as relative failures. Marschner's root sum is the beta_n -> 0 limit, so it is
 scored against the reference at the same beta_n (it fails wherever roughness matters).
@@ -45,6 +46,9 @@ FIG = os.path.join(ROOT, "docs", "figures")
 TOL, FLOOR = 1e-2, 1e-3
 BASE = dict(eta=1.55, sigma_a=(0.25, 0.4, 0.7), beta_m=0.3, beta_n=0.3, alpha=math.radians(2.0))
 
+ASPECT, ROTATION = 0.7, math.radians(30.0)
+ELLIPSE = hairjax.Ellipse(ASPECT**-0.5, ASPECT**0.5, ROTATION)
+
 # name -> (kind, kwargs); kind "near" calls bcsdf(params, wo, wi, h), "far" bcsdf_far(params, wo, wi)
 METHODS = {
     "near exact (default)": ("near", {}),
@@ -58,6 +62,11 @@ METHODS = {
     "far quadrature 64 (default)": ("far", {}),
     "far marschner": ("far", {"azimuthal": "marschner"}),
     "far marschner_cubic": ("far", {"azimuthal": "marschner_cubic"}),
+    # The equal-area ellipse of aspect 0.7 at 30 deg (a typical Asian-to-Caucasian hair's
+    # range is 0.6-0.9; docs/cross_sections.md), scored against its own float64 reference.
+    "near exact, ellipse": ("near", {"cross_section": ELLIPSE}),
+    "far quadrature 64, ellipse": ("far", {"cross_section": ELLIPSE}),
+    "far quadrature 512, ellipse": ("far", {"order": 512, "cross_section": ELLIPSE}),
 }
 
 
@@ -108,16 +117,18 @@ def make_eval(kind, kw):
     return f
 
 
-def reference_eval(kind):
+def reference_eval(kind, kw):
+    """The reference of a method: its own cross-section, exact, in float64 (by the caller)."""
+    section = {"cross_section": kw["cross_section"]} if "cross_section" in kw else {}
     if kind == "near":
-        return make_eval("near", {})
-    return make_eval("far", {"azimuthal": "reference"})
+        return make_eval("near", section)
+    return make_eval("far", {"azimuthal": "reference", **section})
 
 
 def score(kind, kw, cells, dtype):
     """cells: list of (param dict, theta_o, h). Returns (nonfinite_value, nonfinite_grad, err) arrays."""
     f = make_eval(kind, kw)
-    ref = reference_eval(kind)
+    ref = reference_eval(kind, kw)
     g_cells = len(cells)
 
     def stack(key):

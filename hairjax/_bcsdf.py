@@ -356,7 +356,9 @@ def bcsdf_far(
         so it ignores ``detector`` and beta_n (see :mod:`hairjax._marschner`).
     With an :class:`hairjax.Ellipse` ``cross_section`` the average over h (normalised per
     intercepted width) is of the exactly traced near field (docs/cross_sections.md), with the
-    quadrature modes; the Marschner modes then use Marschner 2003's approximation of an
+    quadrature modes, whose traced A_p converge far more slowly in ``order`` than the circle's:
+    64 nodes leave errors above 1e-2 in most of the stability map, 512 only at low beta_n
+    (docs/stability.md); the Marschner modes then use Marschner 2003's approximation of an
     elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
     index replaced by eta* interpolated with cos 2 phi_h (:func:`hairjax._marschner.eccentric_index`).
     Other arguments as :func:`bcsdf`.
