@@ -148,7 +148,8 @@ def eager_compiled(fn):
 
     @functools.wraps(fn)
     def dispatch(*args, **kwargs):
-        if not _thirdparty.is_eager():
+        if not _thirdparty.is_eager() or any(isinstance(v, np.generic) for v in kwargs.values()):
+            # (A NumPy scalar option would be traced as an array; fn names it in its error.)
             return fn(*args, **kwargs)
         args = tuple(_as_array(a) for a in args)
         try:
