@@ -25,6 +25,11 @@ WI = np.array([[-0.6, 0.0, 0.8], [0.8, -0.6, 0.0], [0.0, 0.0, 1.0]])
 H = np.array([0.3, -0.7, 0.95])
 
 
+def _op_by_op(driver):
+    """The plain function an eager-compiled driver wraps."""
+    return driver.op_by_op
+
+
 def _params():
     return hairjax.HairParams(eta=1.55, sigma_a=[0.2, 0.4, 0.8], beta_m=0.3, beta_n=0.3, alpha=0.035)
 
@@ -79,7 +84,7 @@ def test_under_a_trace_the_driver_is_part_of_the_callers_program():
     """Inside jit, grad and vmap the driver is traced as plain JAX (no nested compiled call)."""
     p = _params()
     wo, wi, h = (jnp.asarray(x) for x in (WO, WI, H))
-    direct = np.asarray(hairjax.bcsdf.op_by_op(p, wo, wi, h))
+    direct = np.asarray(_op_by_op(hairjax.bcsdf)(p, wo, wi, h))
     np.testing.assert_allclose(np.asarray(jax.jit(hairjax.bcsdf)(p, wo, wi, h)), direct, rtol=2e-6)
     np.testing.assert_allclose(
         np.asarray(jax.vmap(hairjax.bcsdf, (None, 0, 0, 0))(p, wo, wi, h)), direct, rtol=2e-6
