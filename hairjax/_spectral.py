@@ -58,9 +58,20 @@ def concrete_wavelengths(wavelengths, name: str = "wavelengths") -> np.ndarray:
     return wl
 
 
+@functools.lru_cache(maxsize=1)
+def _colour():
+    """colour-science, imported on first use with the process's NumPy print options kept: its
+    import switches NumPy to the legacy print mode of NumPy 1.13 for every caller."""
+    options = np.get_printoptions()
+    import colour
+
+    np.set_printoptions(**options)
+    return colour
+
+
 def _uniform_shape(wl: np.ndarray, name: str):
     """colour's SpectralShape for uniformly spaced, increasing wavelengths, or ValueError."""
-    from colour import SpectralShape
+    SpectralShape = _colour().SpectralShape
 
     if wl.size < 2:
         raise ValueError(f"{name} must hold at least 2 wavelengths to integrate over, got {wl.size}")
@@ -81,7 +92,7 @@ def _uniform_shape(wl: np.ndarray, name: str):
 
 @functools.lru_cache(maxsize=64)
 def _weights_cached(wl_tuple: tuple) -> np.ndarray:
-    import colour
+    colour = _colour()
 
     wl = np.asarray(wl_tuple, dtype=np.float64)
     shape = _uniform_shape(wl, "wavelengths")
@@ -114,7 +125,7 @@ def spectrum_to_rgb_matrix(wavelengths) -> np.ndarray:
 def white_balance(wavelengths) -> np.ndarray:
     """RGB of the constant spectrum 1 before normalisation (how far from (1, 1, 1) colour-science's
     D65 lands in sRGB on this grid; the normalisation in :func:`spectrum_to_rgb` divides it out)."""
-    import colour
+    colour = _colour()
 
     wl = concrete_wavelengths(wavelengths)
     shape = _uniform_shape(wl, "wavelengths")
@@ -165,7 +176,7 @@ def wavelength_display_colors(wavelengths) -> np.ndarray:
     for drawing spectral channels: colour-science's CIE 1931 xyz of the wavelength, to linear sRGB,
     negative parts removed, scaled to a maximum of 1, then encoded with the sRGB transfer function.
     Only for pictures: not a colorimetric quantity."""
-    import colour
+    colour = _colour()
 
     wl = concrete_wavelengths(wavelengths)
     xyz = colour.wavelength_to_XYZ(wl, colour.MSDS_CMFS[OBSERVER])
@@ -177,7 +188,7 @@ def wavelength_display_colors(wavelengths) -> np.ndarray:
 
 def encode_srgb(rgb) -> np.ndarray:
     """Linear sRGB to display values in [0, 1]: clipped, then colour-science's sRGB transfer function."""
-    import colour
+    colour = _colour()
 
     rgb = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, 1.0)
     return np.clip(colour.cctf_encoding(rgb, function="sRGB"), 0.0, 1.0)
@@ -185,6 +196,6 @@ def encode_srgb(rgb) -> np.ndarray:
 
 def luminance_weights() -> np.ndarray:
     """Y row of sRGB's RGB-to-XYZ matrix (colour-science): Y = rgb @ weights."""
-    import colour
+    colour = _colour()
 
     return np.asarray(colour.RGB_COLOURSPACES[COLOURSPACE].matrix_RGB_to_XYZ[1], dtype=np.float64)

@@ -518,3 +518,26 @@ def test_public_colour_functions_take_options_by_keyword():
         params = inspect.signature(fn).parameters
         for name in names:
             assert params[name].kind is inspect.Parameter.KEYWORD_ONLY, (fn.__name__, name)
+
+
+def test_colour_science_leaves_numpy_print_options_alone():
+    """hairjax's first use of colour-science keeps the process's NumPy print options (colour's
+    import sets the legacy print mode of NumPy 1.13, under which np.int64(3) prints as 3). Run in a
+    fresh process: this file imports colour itself."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, hairjax; hairjax.spectrum_to_rgb_matrix(np.arange(400.0, 701.0, 10.0)); "
+        "print(repr(np.int64(3)), np.get_printoptions()['legacy'])"
+    )
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, "PYTHONPATH": root},
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert out.stdout.split() == ["np.int64(3)", "False"], out.stdout

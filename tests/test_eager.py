@@ -74,8 +74,8 @@ def test_eager_errors_name_the_argument():
         hairjax.bcsdf(p, wo, wi, 1.5)
     with pytest.raises(Exception, match="wo must be a finite unit vector"):
         compat.mitsuba_eval(p, jnp.asarray(WI[0]), 0.5 * wo)  # Mitsuba's (wi, wo) order
-    # (The scalar reads np.int64(3), or 3 once colour-science is imported: it sets NumPy's
-    # legacy print mode.)
+    # (The scalar reads np.int64(3), or 3 in a process that imported colour-science itself, as
+    # tests/test_color.py does: its import sets NumPy's legacy print mode.)
     with pytest.raises(ValueError, match=r"p_max must be a Python int >= 1, got (np\.int64\(3\)|3)$"):
         hairjax.bcsdf(p, wo, wi, 0.3, p_max=np.int64(3))
     with pytest.raises(ValueError, match="longitudinal must be one of"):
