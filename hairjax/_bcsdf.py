@@ -371,8 +371,9 @@ def bcsdf_far(
     m = longitudinal_terms(
         params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
     )
+    # The reference is a fixed panel rule; "quadrature" one Gauss-Legendre panel of ``order``.
+    order, panels = (REFERENCE_ORDER, REFERENCE_PANELS) if azimuthal == "reference" else (order, 1)
     if traced and azimuthal in ("quadrature", "reference"):
-        order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
         s = azimuthal_scale(params.beta_n)
         phi_angle = jnp.asarray(phi.angle)[..., None]
 
@@ -417,7 +418,6 @@ def bcsdf_far(
         value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
     if azimuthal in ("quadrature", "reference"):
-        order, panels = (order, 1) if azimuthal == "quadrature" else (REFERENCE_ORDER, REFERENCE_PANELS)
         an = far_azimuthal_terms(
             params.eta,
             params.sigma_a,

@@ -62,19 +62,20 @@ def _divide_by_abs_cos(bracket, w):
     return jnp.where(positive, bracket / jnp.where(positive, abs_cos, 1.0), bracket)
 
 
-def peer_angles(w):
-    """sin(theta), cos(theta), phi as pbrt and Mitsuba compute them (pbrt's frame, x along the fiber).
-
-    (Unused results cost nothing under ``jit``: the functions below read sin and cos only, and
-    take phi_i - phi_o from the components, :func:`_pbrt_angles`.)
-
-    cos(theta) = SafeSqrt(1 - sin^2 theta) and phi = atan2(w.z, w.y), as in pbrt-v3's f, Pdf
-    and Sample_f and Mitsuba's eval, so that directions that are not unit to the last bit (the
-    table's 9-digit values) give the peers' numbers; :func:`hairjax.bcsdf` may compute
-    cos(theta) otherwise.
-    """
+def peer_inclination(w):
+    """sin(theta), cos(theta) as pbrt and Mitsuba compute them (pbrt's frame, x along the fiber):
+    sin = w.x clipped to [-1, 1], cos = SafeSqrt(1 - sin^2), as in pbrt-v3's f, Pdf and Sample_f
+    and Mitsuba's eval, so that directions that are not unit to the last bit (the table's
+    9-digit values) give the peers' numbers; :func:`hairjax.bcsdf` may compute cos(theta)
+    otherwise."""
     sin_theta = jnp.clip(w[..., 0], -1.0, 1.0)
-    return sin_theta, cos_from_sin(sin_theta), safe_atan2(w[..., 2], w[..., 1])
+    return sin_theta, cos_from_sin(sin_theta)
+
+
+def peer_angles(w):
+    """sin(theta), cos(theta) (:func:`peer_inclination`) and phi = atan2(w.z, w.y), as pbrt and
+    Mitsuba compute them (pbrt's frame, x along the fiber)."""
+    return (*peer_inclination(w), safe_atan2(w[..., 2], w[..., 1]))
 
 
 def _bracket(params, sin_o, cos_o, sin_i, cos_i, phi, h, *, bessel):
@@ -91,13 +92,13 @@ def _input_rules(params, h=None, **directions):
 
 def _pbrt_angles(params, wo, wi, h):
     """The rules of every input, and the angles as pbrt computes them: sin and cos theta by
-    :func:`peer_angles`, and e^{i (phi_i - phi_o)} from the directions' (y, z) components
+    :func:`peer_inclination`, and e^{i (phi_i - phi_o)} from the directions' (y, z) components
     (:func:`hairjax._directions.relative_azimuth`), which is cos and sin of pbrt's
     atan2(wi.z, wi.y) - atan2(wo.z, wo.y) without taking an angle."""
     wo, wi, h = jnp.asarray(wo), jnp.asarray(wi), jnp.asarray(h)
     rules = _input_rules(params, h, wo=wo, wi=wi)
-    sin_o, cos_o, _ = peer_angles(wo)
-    sin_i, cos_i, _ = peer_angles(wi)
+    sin_o, cos_o = peer_inclination(wo)
+    sin_i, cos_i = peer_inclination(wi)
     return rules, wi, h, sin_o, cos_o, sin_i, cos_i, relative_azimuth(wo, wi)
 
 
@@ -107,7 +108,7 @@ def pbrt_f(params: HairParams, wo, wi, h, *, bessel: str = "exact"):
 
     The bracket of :func:`hairjax.bcsdf` (three explicit lobes and the residual, scale tilt
     on theta_o) divided by |wi.z| where that is > 0, as pbrt does (its integrator multiplies
-    the cosine back), with the angles computed as pbrt does (:func:`peer_angles`).
+    the cosine back), with the angles computed as pbrt does (:func:`peer_inclination`).
 
     Args:
       params: :class:`HairParams`.
@@ -260,8 +261,8 @@ def mitsuba_eval(params: HairParams, wi, wo, *, bessel: str = "exact"):
     wi, wo = jnp.asarray(wi), jnp.asarray(wo)
     rules = _input_rules(params, wi=wi, wo=wo)
     wo_pbrt, wi_pbrt = mitsuba_frame_to_pbrt(wi), mitsuba_frame_to_pbrt(wo)
-    sin_o, cos_o, _ = peer_angles(wo_pbrt)
-    sin_i, cos_i, _ = peer_angles(wi_pbrt)
+    sin_o, cos_o = peer_inclination(wo_pbrt)
+    sin_i, cos_i = peer_inclination(wi_pbrt)
 
     # h from the viewer direction, as Mitsuba's eval computes it.
     x, z = wi[..., 0], wi[..., 2]

@@ -3,7 +3,7 @@
 "Empty caches" means a new, empty HOME for the child process: hairjax's persistent compilation
 cache (~/.cache/hairjax/jax) and Dr.Jit's kernel cache (~/.drjit) both live there, so neither
 side finds anything compiled before. The "warm" rows run the same child a second time with the
-same HOME, as a user's second session would. Each child prints its own clock from the start of
+same HOME, as a second run on the user's machine would. Each child prints its own clock from the start of
 the interpreter's work (before any import) to the first value on the host; the parent adds
 nothing of its own. The fastest of ``repeats`` runs (each in a new HOME) is reported.
 """
