@@ -123,6 +123,84 @@ def detector_density(x, s, kind: str = "logistic", weight=None):
     raise ValueError(f"detector must be one of {DETECTORS}, got {kind!r}")
 
 
+# The far field's panel rule (hairjax._farfield) integrates a detector exactly over a panel on
+# which the exit azimuth is linear, through the detector's CDF F and its integral S.
+
+
+def _logistic_period(y, s):
+    """(F, S, M) of the trimmed logistic on one period: F(y) = int_{-pi}^{y} D, S(y) = int_{-pi}^{y} F,
+    M = F(pi) = 1. With c = 1 / (1 + e^{pi/s}) and Z = tanh(pi / 2s) = 1 - 2c:
+    F = (sigmoid(y/s) - c) / Z,  S = (s [softplus(y/s) - softplus(-pi/s)] - c (y + pi)) / Z."""
+    inv_s = 1.0 / s
+    c = jax.nn.sigmoid(-PI * inv_s)
+    inv_z = 1.0 / jnp.tanh((0.5 * PI) * inv_s)
+    f = (jax.nn.sigmoid(y * inv_s) - c) * inv_z
+    # s softplus(y/s) = max(y, 0) + s log(1 + e^{-|y|/s}): the part linear in y does not depend
+    # on s, so that dS/ds does not cancel (u - u sigmoid(u) for large u = y/s).
+    tail = lambda a: s * jnp.log1p(jnp.exp(-a * inv_s))  # noqa: E731
+    big_s = jnp.maximum(y, 0.0) + tail(jnp.abs(y)) - tail(PI) - c * (y + PI)
+    return f, big_s * inv_z, 1.0
+
+
+def _gaussian_period(y, s, terms: int = 2):
+    """(F, S, M) of :func:`wrapped_gaussian` (its images k = -terms..terms) on one period, as in
+    :func:`_logistic_period`; M = erf((2 terms + 1) pi / (sigma sqrt 2)) (the images' sum telescopes).
+    With Phi the normal CDF and Psi(u) = u Phi(u / sigma) + sigma phi(u / sigma), its integral:
+    F = sum_k Phi((y + 2 pi k) / sigma) - Phi((2 pi k - pi) / sigma),
+    S = sum_k Psi(y + 2 pi k) - Psi(2 pi k - pi) - (y + pi) Phi((2 pi k - pi) / sigma)."""
+    sigma = (PI / np.sqrt(3.0)) * s
+    cdf = lambda u: jax.scipy.special.ndtr(u / sigma)  # noqa: E731
+    psi = lambda u: u * cdf(u) + sigma * (1.0 / np.sqrt(TWO_PI)) * jnp.exp(-0.5 * jnp.square(u / sigma))  # noqa: E731
+    f = big_s = 0.0
+    for k in range(-terms, terms + 1):
+        lo = TWO_PI * k - PI
+        f = f + cdf(y + TWO_PI * k) - cdf(lo)
+        big_s = big_s + psi(y + TWO_PI * k) - psi(lo) - (y + PI) * cdf(lo)
+    return f, big_s, jax.scipy.special.erf((2 * terms + 1) * PI / (sigma * np.sqrt(2.0)))
+
+
+def detector_cdf(x, s, kind: str = "logistic"):
+    """(F, S): the CDF of the detector's periodic extension, F(x) = int_{-pi}^{x} D, and its
+    integral S(x) = int_{-pi}^{x} F, for x in [-3 pi, 3 pi].
+
+    With x = y + 2 pi n, y in [-pi, pi], and (F, S, M) on one period (M = F(pi); S(pi) = pi M
+    for a detector even in x): F(x) = F(y) + n M and S(x) = S(y) + M n (pi n + y + pi).
+    """
+    n = jnp.round(x * (1.0 / TWO_PI))
+    y = x - TWO_PI * n
+    f, big_s, mass = (_logistic_period if kind == "logistic" else _gaussian_period)(y, s)
+    return f + n * mass, big_s + mass * n * (PI * n + y + PI)
+
+
+PANEL_TAYLOR = 0.05  # |Delta Phi| / s below which a panel takes the Taylor form (panel_moments)
+
+
+def panel_moments(x0, d_phi, s, kind: str = "logistic"):
+    """(W0, W1) = (int_0^1 D(x0 - t dPhi) dt, int_0^1 t D(x0 - t dPhi) dt): the detector over
+    one panel on which the lobe offset runs linearly from x0 to x0 - dPhi.
+
+    With F and S of :func:`detector_cdf` and x1 = x0 - dPhi:
+        W0 = (F(x0) - F(x1)) / dPhi,   W1 = (S(x0) - S(x1) - dPhi F(x1)) / dPhi^2.
+    Both are divided differences that cancel as dPhi -> 0 (a stationary exit azimuth, the
+    caustics): below |dPhi| = PANEL_TAYLOR s they take their Taylor forms about the midpoint
+    x_m, W0 = D(x_m) and W1 = D(x_m) / 2 - dPhi D'(x_m) / 12, whose next terms are
+    (dPhi / s)^2 / 48 ~ 5e-5 of D. ``x0`` wrapped to [-pi, pi], |dPhi| <= 2 pi.
+    """
+    small = jnp.abs(d_phi) < PANEL_TAYLOR * s
+    d = jnp.where(small, 1.0, d_phi)  # the double where: no 0/0 in the branch not taken
+    f0, s0 = detector_cdf(x0, s, kind)
+    f1, s1 = detector_cdf(x0 - d, s, kind)
+    inv_d = 1.0 / d
+    w0 = (f0 - f1) * inv_d
+    w1 = (s0 - s1 - d * f1) * (inv_d * inv_d)
+    x_m = wrap_angle(x0 - 0.5 * jnp.where(small, d_phi, 0.0))
+    density, slope = jax.jvp(lambda x: detector_density(x, s, kind), (x_m,), (jnp.ones_like(x_m),))
+    return (
+        jnp.where(small, density, w0),
+        jnp.where(small, 0.5 * density - (1.0 / 12.0) * d_phi * slope, w1),
+    )
+
+
 class Azimuth(NamedTuple):
     """e^{i phi}, phi = phi_i - phi_o, as an unnormalised complex number: (cos phi, sin phi)
     times any positive factor (angles taken of it are scale-free)."""

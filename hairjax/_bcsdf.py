@@ -41,7 +41,16 @@ from ._cross_section import Circle, check_cross_section, over_orientations, sect
 from ._custom_types import BCSDFValue, Direction, Offset
 from ._directions import azimuth_direction, direction_inclination, relative_azimuth
 from ._ellipse import paths as ellipse_paths
-from ._farfield import circle_paths, convolve, traced_paths
+from ._farfield import (
+    FAR_LEVELS,
+    TRACED_LEVELS,
+    OffsetRule,
+    adaptive_terms,
+    circle_paths,
+    convolve,
+    gauss,
+    traced_paths,
+)
 from ._longitudinal import LONGITUDINAL, longitudinal_terms
 from ._marschner import eccentric_index, far_roots
 from ._params import HairParams, params_rules
@@ -314,19 +323,41 @@ AZIMUTHAL_FAR = ("quadrature", "reference", "marschner", "marschner_cubic")
 
 
 REFERENCE_ORDER, REFERENCE_PANELS = 16, 256
+REFERENCE_RULE = gauss(REFERENCE_ORDER, REFERENCE_PANELS)
 
 
-def far_azimuthal_terms(eta, sigma_a, beta_n, sin_o, cos_o, phi, *, p_max, detector, order, panels=1):
-    """[(1/2) int A_p N_p dh] per lobe (+ residual), each (..., C): the far-field kernel
-    (:mod:`hairjax._farfield`) with one sample per incident direction.
+def far_rule(azimuthal: str, order):
+    """The static node set of a far-field call: the reference's panels, Gauss-Legendre of
+    ``order`` nodes, or None (``order=None``: chosen from beta_n, :func:`hairjax._farfield.adaptive_terms`)."""
+    if azimuthal == "reference":
+        return REFERENCE_RULE
+    return None if order is None else gauss(order)
+
+
+def azimuthal_far_terms(make_paths, phi, beta_n, *, rule, detector, levels=FAR_LEVELS):
+    """[(1/2) int A_p N_p dh] per lobe (+ residual), each (..., C), one sample per row:
+    ``make_paths(rule)`` on ``rule``, or on the rule of ``levels`` beta_n calls for if ``rule`` is None."""
+    phi = jnp.asarray(phi)[..., None]
+    s = azimuthal_scale(beta_n)
+    if rule is None:
+        terms = adaptive_terms(make_paths, phi, s, detector=detector, levels=levels)
+    else:
+        terms = convolve(make_paths(rule), phi, s, detector=detector, rule=rule)
+    return [t[..., 0, :] for t in terms]
+
+
+def far_azimuthal_terms(eta, sigma_a, beta_n, sin_o, cos_o, phi, *, p_max, detector, rule: OffsetRule):
+    """[(1/2) int A_p N_p dh] per lobe (+ residual), each (..., C), of the circular section
+    (:mod:`hairjax._farfield`) with one sample per incident direction, on ``rule`` (None: chosen
+    from beta_n).
 
     ``phi``: an :class:`hairjax._azimuthal.Azimuth` or the angle phi_i - phi_o.
     """
-    paths = circle_paths(eta, sigma_a, sin_o, cos_o, p_max=p_max, order=order, panels=panels)
-    terms = convolve(
-        paths, jnp.asarray(as_azimuth(phi).angle)[..., None], azimuthal_scale(beta_n), detector=detector
-    )
-    return [t[..., 0, :] for t in terms]
+
+    def make_paths(r):
+        return circle_paths(eta, sigma_a, sin_o, cos_o, p_max=p_max, rule=r)
+
+    return azimuthal_far_terms(make_paths, as_azimuth(phi).angle, beta_n, rule=rule, detector=detector)
 
 
 @eager_compiled
@@ -339,7 +370,7 @@ def bcsdf_far(
     longitudinal: str = "exact",
     detector: str = "logistic",
     azimuthal: str = "quadrature",
-    order: int = 64,
+    order: int | None = None,
     residual: bool = True,
     cross_section=Circle(),
 ) -> BCSDFValue:
@@ -347,7 +378,13 @@ def bcsdf_far(
 
     What a detector far from a uniformly lit fiber sees. ``azimuthal`` selects how the
     average over h is done:
-      "quadrature": Gauss-Legendre of ``order`` nodes in gamma_i = asin h (default);
+      "quadrature" (default): over gamma_i = asin h, with ``order`` Gauss-Legendre nodes, or
+        with ``order=None`` (default) on the rule the azimuthal roughness calls for
+        (``hairjax._farfield.FAR_LEVELS``): 64 Gauss-Legendre nodes while the logistic scale
+        s >= 0.1 (beta_n >~ 0.27), else the panel rule, which integrates the detector exactly
+        on 128 or 256 panels (docs/theory.md §7) and stays accurate, to ~3e-3 relative,
+        down to beta_n = 0.01, where 64 Gauss nodes alias (docs/stability.md item 8). One rule
+        runs per call, the one the smallest beta_n among its samples needs;
       "reference": 256 panels of 16 nodes, the high-accuracy reference the others are
         measured against (accurate to ~1e-9 relative for beta_n >= 0.05);
       "marschner" / "marschner_cubic": Marschner 2003's sum over the roots of
@@ -365,25 +402,25 @@ def bcsdf_far(
     """
     check_model_options(p_max, longitudinal, detector)
     choice_option("azimuthal", azimuthal, AZIMUTHAL_FAR)
-    int_option("order", order, 1)
+    if order is not None:
+        int_option("order", order, 1)
     traced = not isinstance(check_cross_section(cross_section), Circle)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi)
     m = longitudinal_terms(
         params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
     )
-    # The reference is a fixed panel rule; "quadrature" one Gauss-Legendre panel of ``order``.
-    order, panels = (REFERENCE_ORDER, REFERENCE_PANELS) if azimuthal == "reference" else (order, 1)
+    rule = far_rule(azimuthal, order)
+    root_order = 64 if order is None else order  # the Marschner modes' residual lobe (smooth in h)
     if traced and azimuthal in ("quadrature", "reference"):
-        s = azimuthal_scale(params.beta_n)
-        phi_angle = jnp.asarray(phi.angle)[..., None]
 
         def evaluate(w, e):
-            paths = traced_paths(
-                params.eta, params.sigma_a, cos_o, w, e.a, e.b, p_max=p_max, order=order, panels=panels
+            def make_paths(r):
+                return traced_paths(params.eta, params.sigma_a, cos_o, w, e.a, e.b, p_max=p_max, rule=r)
+
+            an = azimuthal_far_terms(
+                make_paths, phi.angle, params.beta_n, rule=rule, detector=detector, levels=TRACED_LEVELS
             )
-            return lobe_sum(
-                m, [t[..., 0, :] for t in convolve(paths, phi_angle, s, detector=detector)], residual
-            )
+            return lobe_sum(m, an, residual)
 
         value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
@@ -410,7 +447,7 @@ def bcsdf_far(
                 phi.angle,
                 p_max=p_max,
                 cubic=cubic,
-                order=order,
+                order=root_order,
                 eta_trt=eta_trt,
             )
             return lobe_sum(m, an, residual)
@@ -427,8 +464,7 @@ def bcsdf_far(
             phi,
             p_max=p_max,
             detector=detector,
-            order=order,
-            panels=panels,
+            rule=rule,
         )
     else:
         an = far_roots(
@@ -439,6 +475,6 @@ def bcsdf_far(
             phi.angle,
             p_max=p_max,
             cubic=(azimuthal == "marschner_cubic"),
-            order=order,
+            order=root_order,
         )
     return checked(lobe_sum(m, an, residual), rules)

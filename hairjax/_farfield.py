@@ -2,28 +2,33 @@
 
     [N_p A_p](phi) = (1/2) int_{-1}^{1} A_p(h) D(phi - Phi(p, h); s) dh      (docs/theory.md §7)
 
-evaluated by the Gauss-Legendre rule in gamma_i = asin h (:func:`hairjax._quadrature.offset_rule`)
-in three steps:
+evaluated over gamma_i = asin h on a node set (:class:`OffsetRule`) in three steps:
 
 1. *Path quantities on the h nodes* (:class:`NodePaths`): w_k A_p(h_k), Phi(p, h_k) and the
    integral of the residual lobe. They depend on the fiber (eta, sigma_a) and the incident
    direction wo, not on the scattered direction: :func:`circle_paths` is this step for the
-   circular section, from the inclination theta_o alone (docs/theory.md §4-§5). A section
-   whose A_p and Phi also depend on the incident azimuth replaces this function and keeps the
-   other two steps.
-2. *Detector convolution* (:func:`convolve`): for each scattered azimuth phi,
-   sum_k D(phi - Phi(p, h_k); s) w_k A_p(h_k), one detector matrix (:func:`detector_matrix`)
-   contracted with the node weights (:func:`contract`).
+   circular section, from the inclination theta_o alone (docs/theory.md §4-§5), and
+   :func:`traced_paths` for an ellipse, whose A_p and Phi also depend on the incident azimuth.
+2. *Detector convolution* (:func:`convolve`): for each scattered azimuth phi, the node
+   quantities contracted with a detector matrix (:func:`contract`), whose form is the rule's:
+   - ``"gauss"``: Gauss-Legendre in gamma_i, the matrix D(phi - Phi(p, h_k); s)
+     (:func:`detector_matrix`). Geometric convergence while the detector is wider than the
+     spacing of the Phi(p, h_k); aliasing once it is narrower (docs/stability.md item 8).
+   - ``"panel"``: equal panels in gamma_i, on each of which A_p cos gamma_i and Phi are taken
+     as linear and the detector is integrated exactly (:func:`panel_matrix`), then Richardson
+     extrapolation against every other node. Second order, whatever the detector's width,
+     down to the delta-function limit (docs/theory.md §7).
 3. *Lobe sum*: sum_p M_p [N_p A_p] (:func:`hairjax._bcsdf.lobe_sum`).
 
 Step 1 runs once per incident direction (a "row"), step 2 for every scattered direction of
 that row. :func:`hairjax.bcsdf_far` is the case of one sample per row; the fit
 (:mod:`hairjax._fit`) lays its samples out in rows of equal theta_o, so that step 1 runs once
-per row.
+per row. :func:`adaptive_terms` chooses the rule from the detector's scale (``FAR_LEVELS``).
 """
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ._attenuation import (
@@ -33,11 +38,48 @@ from ._attenuation import (
     residual_from_factors,
     traced_attenuations,
 )
-from ._azimuthal import detector_around_exit
+from ._azimuthal import detector_around_exit, panel_moments
 from ._ellipse import Vec
 from ._ellipse import paths as ellipse_paths
-from ._quadrature import offset_nodes
-from ._safe import PI, safe_atan2
+from ._quadrature import offset_nodes, panel_nodes
+from ._safe import PI, safe_atan2, wrap_angle
+
+
+class OffsetRule(NamedTuple):
+    """A node set over h (static): ``kind`` "gauss" (``panels`` Gauss-Legendre panels of
+    ``order`` nodes) or "panel" (``order`` equal panels, order + 1 nodes)."""
+
+    kind: str
+    order: int
+    panels: int = 1
+
+    @property
+    def size(self) -> int:
+        return self.order * self.panels if self.kind == "gauss" else self.order + 1
+
+
+def gauss(order: int, panels: int = 1) -> OffsetRule:
+    return OffsetRule("gauss", order, panels)
+
+
+# The default far field's rules, by the detector's logistic scale s (docs/performance.md §7):
+# (lowest s, rule). Gauss-Legendre of 64 nodes while s >= 0.1 (beta_n >~ 0.27, relative error
+# <~ 1e-4); below, where it aliases, the panel rule, on 128 panels down to s = 0.02
+# (beta_n ~ 0.07) and 256 panels below that (errors <~ 2e-3 and <~ 3e-3 down to beta_n = 0.01).
+FAR_LEVELS = ((0.1, gauss(64)), (0.02, OffsetRule("panel", 128)), (0.0, OffsetRule("panel", 256)))
+# An elliptical section's traced A_p and Phi are not smooth enough in h for Gauss-Legendre
+# (64 nodes are off by ~1e-2 even at beta_n = 0.3): the panel rule at every scale, 256 panels
+# down to s = 0.02 and 512 below (errors <~ 3e-3 and <~ 1e-3 down to beta_n = 0.01).
+TRACED_LEVELS = ((0.02, OffsetRule("panel", 256)), (0.0, OffsetRule("panel", 512)))
+
+
+def rule_nodes(rule: OffsetRule, dtype):
+    """(h, weight, smooth weight) of ``rule``, each (rule.size,): the weights of the lobes'
+    integrals, and those of an integrand smooth in h (the residual lobe; Simpson's for panels)."""
+    if rule.kind == "gauss":
+        h, weight = offset_nodes(rule.order, rule.panels, dtype)
+        return h, weight, weight
+    return panel_nodes(rule.order, dtype)
 
 
 class NodePaths(NamedTuple):
@@ -55,38 +97,37 @@ class NodePaths(NamedTuple):
     residual: jnp.ndarray
 
 
-def _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, order, panels):
-    """The nodes h (K,), weights (K,), and the path factors on them, (..., K, C)."""
-    h, weight = offset_nodes(order, panels, jnp.result_type(sin_theta_o, eta))
+def _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule):
+    """The nodes h (K,), both weights (K,), and the path factors on the nodes, (..., K, C)."""
+    h, weight, smooth = rule_nodes(rule, jnp.result_type(sin_theta_o, eta))
     sin_r, cos_r = jnp.asarray(sin_theta_o)[..., None], jnp.asarray(cos_theta_o)[..., None]
-    return h, weight, sin_r, cos_r, path_factors(h, sin_r, cos_r, eta, sigma_a, channel_axis=True)
+    return h, weight, smooth, sin_r, cos_r, path_factors(h, sin_r, cos_r, eta, sigma_a, channel_axis=True)
 
 
 def _residual_integral(pf, weight, p_max):
     return jnp.einsum("...kc,k->...c", residual_from_factors(p_max, pf), weight) * (1.0 / (2.0 * PI))
 
 
-def residual_term(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int, panels: int = 1):
-    """:attr:`NodePaths.residual` alone (the far field of the residual lobe, smooth in h)."""
-    _, weight, _, _, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, order, panels)
-    return _residual_integral(pf, weight, p_max)
+def residual_term(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int):
+    """:attr:`NodePaths.residual` alone (the far field of the residual lobe, smooth in h), on
+    Gauss-Legendre of ``order`` nodes."""
+    *_, smooth, _, _, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, gauss(order))
+    return _residual_integral(pf, smooth, p_max)
 
 
-def circle_paths(
-    eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int, panels: int = 1
-) -> NodePaths:
+def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, rule: OffsetRule) -> NodePaths:
     """:class:`NodePaths` of the circular section, incident inclination theta_o (rows (...,)).
 
     A_p from the path factors of :mod:`hairjax._attenuation` and Phi(p, h) = 2 p gamma_t -
     2 gamma_i + p pi (docs/theory.md §4-§5), both depending on theta_o only.
     """
-    h, weight, sin_r, cos_r, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, order, panels)
+    h, weight, smooth, sin_r, cos_r, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule)
     attenuation = [attenuation_from_factors(p, pf) * weight[:, None] for p in range(p_max)]
     exit_azimuth = [exit_azimuth_kernel(p, h, sin_r, cos_r, eta) for p in range(p_max)]
-    return NodePaths(attenuation, exit_azimuth, _residual_integral(pf, weight, p_max))
+    return NodePaths(attenuation, exit_azimuth, _residual_integral(pf, smooth, p_max))
 
 
-def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, order: int, panels: int = 1) -> NodePaths:
+def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, rule: OffsetRule) -> NodePaths:
     """:class:`NodePaths` of an elliptical section (semi-axes a, b), traced on the h nodes.
 
     ``w``: the unit projected direction toward the light in the ellipse's axes (rows (...,));
@@ -94,14 +135,14 @@ def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, order: int, 
     depend on the incident azimuth as well as on theta_o. Phi is the wrapped angle of the exit
     direction (the detector reads wrapped differences only).
     """
-    h, weight = offset_nodes(order, panels, jnp.result_type(cos_theta_o, eta))
+    h, weight, smooth = rule_nodes(rule, jnp.result_type(cos_theta_o, eta))
     ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731 - the node axis
     paths = ellipse_paths(p_max, h, Vec(ex(w.y), ex(w.z)), ex(a), ex(b), ex(cos_theta_o), ex(eta))
     lobes, residual = traced_attenuations(paths, sigma_a, channel_axis=True)
     attenuation = [a_p * weight[:, None] for a_p in lobes]
     exit_azimuth = [safe_atan2(e.z, e.y) for e in paths.exit]
     return NodePaths(
-        attenuation, exit_azimuth, jnp.einsum("...kc,k->...c", residual, weight) * (1.0 / (2.0 * PI))
+        attenuation, exit_azimuth, jnp.einsum("...kc,k->...c", residual, smooth) * (1.0 / (2.0 * PI))
     )
 
 
@@ -115,14 +156,60 @@ def contract(d, attenuation_p):
     return jnp.einsum("...mk,...kc->...mc", d, attenuation_p)
 
 
-def convolve(paths: NodePaths, phi, s, *, detector: str):
+def panel_matrix(phi, exit_azimuth_p, s, detector: str):
+    """The panel rule's detector matrix, (..., M, K + 1): the hat-basis weights of each node.
+
+    On panel j the lobe offset phi - Phi runs linearly from x0 = phi - Phi_j by
+    dPhi_j = Phi_{j+1} - Phi_j (both wrapped), and the linear interpolant of w A between its
+    nodes integrates against the detector to w_j A_j (W0 - W1)_j + w_{j+1} A_{j+1} W1_j
+    (:func:`hairjax._azimuthal.panel_moments`; the trapezoid weights w hold the panel width).
+    """
+    x0 = wrap_angle(phi[..., :, None] - exit_azimuth_p[..., None, :-1])
+    d_phi = wrap_angle(exit_azimuth_p[..., 1:] - exit_azimuth_p[..., :-1])[..., None, :]
+    w0, w1 = panel_moments(x0, d_phi, s, detector)
+    zero = jnp.zeros_like(w1[..., :1])
+    return jnp.concatenate([w0 - w1, zero], -1) + jnp.concatenate([zero, w1], -1)
+
+
+def _panel_term(phi, exit_azimuth_p, attenuation_p, s, detector):
+    """Richardson's (4 T_K - T_{K/2}) / 3 of the panel rule on K and K / 2 panels (every other
+    node, twice the weight): the second-order error cancels where the integrand is resolved."""
+    fine = contract(panel_matrix(phi, exit_azimuth_p, s, detector), attenuation_p)
+    coarse = contract(
+        panel_matrix(phi, exit_azimuth_p[..., ::2], s, detector), 2.0 * attenuation_p[..., ::2, :]
+    )
+    return (4.0 * fine - coarse) * (1.0 / 3.0)
+
+
+def convolve(paths: NodePaths, phi, s, *, detector: str, rule: OffsetRule):
     """[N_p A_p] per lobe p < p_max, each (..., M, C), and the residual term, (..., 1, C).
 
     ``phi``: (..., M) azimuths phi_i - phi_o of the M samples of each row (radians);
-    ``s``: the detector's logistic scale.
+    ``s``: the detector's logistic scale; ``rule``: the node set ``paths`` is on.
     """
-    terms = [
-        contract(detector_matrix(phi, q, s, detector), a)
-        for a, q in zip(paths.attenuation, paths.exit_azimuth)
-    ]
+    if rule.kind == "panel":
+        terms = [_panel_term(phi, q, a, s, detector) for a, q in zip(paths.attenuation, paths.exit_azimuth)]
+    else:
+        terms = [
+            contract(detector_matrix(phi, q, s, detector), a)
+            for a, q in zip(paths.attenuation, paths.exit_azimuth)
+        ]
     return terms + [paths.residual[..., None, :]]
+
+
+def adaptive_terms(make_paths, phi, s, *, detector: str, levels=FAR_LEVELS):
+    """:func:`convolve` on the rule of ``levels`` that the smallest scale in ``s`` calls for.
+
+    ``make_paths(rule)`` gives the :class:`NodePaths` on a rule. One ``lax.switch`` on a scalar:
+    each call runs one rule, for all its samples (the one the narrowest detector among them
+    needs); under ``vmap`` over ``s`` the switch becomes a select and every level runs.
+    """
+    s_min = jnp.min(jnp.asarray(s))
+    index = sum((s_min < lowest).astype(jnp.int32) for lowest, _ in levels[:-1])
+    branches = [
+        (lambda rule=rule: convolve(make_paths(rule), phi, s, detector=detector, rule=rule))
+        for _, rule in levels
+    ]
+    if len(branches) == 1:
+        return branches[0]()
+    return jax.lax.switch(index, branches)

@@ -9,6 +9,8 @@ are used, so that a kernel's dtype follows its inputs.
   the rule converges geometrically for smooth detectors (docs/theory.md §7).
   :func:`offset_nodes` gives its nodes h and weights as arrays of a dtype: the node set of
   the far field, the Marschner residual and the fit.
+- :func:`panel_rule`: the same integral on equal panels in gamma_i, for the far field's
+  panel rule (:mod:`hairjax._farfield`), which integrates the detector exactly on each panel.
 - :func:`half_offset_rule`: the same integral for integrands even in h, on [0, 1].
 - :func:`inclination_rule`: the mean over theta in [0, pi/2] with weight cos^2 theta
   (uniform illumination of a long fiber).
@@ -52,6 +54,35 @@ def offset_nodes(order: int, panels: int, dtype):
     """(h, weight) of :func:`offset_rule` as arrays of ``dtype``, each of shape (order * panels,)."""
     gamma, weight = offset_rule(order, panels)
     return jnp.asarray(np.sin(gamma), dtype), jnp.asarray(weight, dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def panel_rule(panels: int):
+    """Nodes gamma_i on ``panels`` equal panels of [-pi/2, pi/2] (panels + 1 nodes, ends
+    included), with the trapezoid weights and Simpson's weights of (1/2) int_{-1}^{1} g(h) dh.
+
+    Both sets include cos(gamma_i) / 2 (dh = cos gamma_i d gamma_i), which is 0 at the ends.
+    The trapezoid weights w_k = (pi / panels) cos(gamma_k) / 2 are the values of the hat basis
+    the far field's panel rule integrates against; Simpson's (``panels`` even) are the
+    Richardson extrapolation of the trapezoid rule on ``panels`` and ``panels / 2`` panels,
+    for integrands smooth in gamma_i.
+    """
+    if panels < 2 or panels % 2:
+        raise ValueError(f"panels must be an even integer >= 2, got {panels}")
+    gamma = np.linspace(-0.5 * np.pi, 0.5 * np.pi, panels + 1)
+    cos = np.cos(gamma)
+    cos[[0, -1]] = 0.0
+    trapezoid = 0.5 * cos * (np.pi / panels)
+    simpson = trapezoid * np.where(np.arange(panels + 1) % 2, 4.0, 2.0) / 3.0
+    return gamma, trapezoid, simpson
+
+
+def panel_nodes(panels: int, dtype):
+    """(h, trapezoid weight, Simpson weight) of :func:`panel_rule` as arrays of ``dtype``, (panels + 1,)."""
+    gamma, trapezoid, simpson = panel_rule(panels)
+    h = np.sin(gamma)
+    h[[0, -1]] = (-1.0, 1.0)
+    return tuple(jnp.asarray(x, dtype) for x in (h, trapezoid, simpson))
 
 
 @functools.lru_cache(maxsize=None)

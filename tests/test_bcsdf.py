@@ -97,7 +97,7 @@ def test_far_quadrature_converges_to_reference():
 
 def test_reference_is_converged_at_low_roughness():
     """The reference mode at beta_n = 0.01 changes by < 1e-4 when its nodes are quadrupled."""
-    from hairjax import _bcsdf, _longitudinal
+    from hairjax import _bcsdf, _farfield, _longitudinal
 
     params = hairjax.HairParams(1.55, [0.3], 0.3, 0.01, 0.0)
     wo, wi, _ = _cone_scan(0.2, 61)
@@ -115,8 +115,7 @@ def test_reference_is_converged_at_low_roughness():
         phi,
         p_max=3,
         detector="logistic",
-        order=16,
-        panels=1024,
+        rule=_farfield.gauss(16, 1024),
     )
     fine = _bcsdf.lobe_sum(m, an, True)
     assert float(jnp.max(jnp.abs(fine - ref)) / jnp.max(ref)) < 1e-4

@@ -99,19 +99,22 @@ def test_bcsdf_far_defaults_never_fail(dtype):
     _check(lambda p, wo, wi, h: hairjax.bcsdf_far(p, wo, wi), False, dtype)
 
 
-def test_far_default_matches_reference_where_resolved():
-    """The default 64-node far field is within 1e-2 of the reference for beta_n >= 0.1.
+@pytest.mark.parametrize("section", ["circle", "ellipse"])
+def test_far_default_matches_reference(section):
+    """The default far field is within 1e-2 of the reference at every case, beta_n = 0.01 included.
 
-    Below that the fixed rule aliases (docs/stability.md item 8; docs/stability.md
-    maps where); ``hairjax.select_model`` picks a larger order or the reference there.
+    The reference is 256 panels of 16 Gauss-Legendre nodes (4,096 nodes, converged to ~1e-4
+    at beta_n = 0.01: tests/test_bcsdf.py::test_reference_is_converged_at_low_roughness); the
+    default picks its rule from beta_n (hairjax._farfield.FAR_LEVELS, TRACED_LEVELS), and the
+    64-node Gauss rule alone fails this below beta_n ~ 0.2 (docs/stability.md item 8). The
+    ellipse is the stability map's, aspect 0.7 at 30 deg.
     """
     wo, wi = _directions()
     wo, wi = jnp.asarray(wo), jnp.asarray(wi)
-    far = jax.jit(lambda p, a, b: hairjax.bcsdf_far(p, a, b))
-    ref = jax.jit(lambda p, a, b: hairjax.bcsdf_far(p, a, b, azimuthal="reference"))
-    for case in CASES:
-        if case["beta_n"] < 0.1:
-            continue
+    cs = hairjax.Circle() if section == "circle" else hairjax.Ellipse(0.7**-0.5, 0.7**0.5, math.radians(30.0))
+    far = jax.jit(lambda p, a, b: hairjax.bcsdf_far(p, a, b, cross_section=cs))
+    ref = jax.jit(lambda p, a, b: hairjax.bcsdf_far(p, a, b, azimuthal="reference", cross_section=cs))
+    for case in CASES if section == "circle" else CASES[:1] + CASES[-3:]:
         prm = _params(case, jnp.float64)
         v, r = np.asarray(far(prm, wo, wi)), np.asarray(ref(prm, wo, wi))
         err = np.max(np.abs(v - r) / np.maximum(np.abs(r), FLOOR))

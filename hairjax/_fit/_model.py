@@ -25,7 +25,7 @@ from jax.custom_derivatives import SymbolicZero
 from .._azimuthal import azimuthal_scale, detector_around_exit
 from .._bcsdf import lobe_sum
 from .._cross_section import ORIENTATIONS, Ellipse, local_direction, orientations
-from .._farfield import NodePaths, circle_paths, contract, convolve, traced_paths
+from .._farfield import NodePaths, circle_paths, contract, convolve, gauss, traced_paths
 from .._longitudinal import longitudinal_terms
 from ._layout import RowGeometry
 
@@ -53,14 +53,14 @@ def _paths(eta, sigma_a, shape, g: RowGeometry, *, order, p_max, section, orient
     to the detector's azimuth.
     """
     if section == "circle":
-        return circle_paths(eta, sigma_a, g.sin_o_row, g.cos_o_row, p_max=p_max, order=order)
+        return circle_paths(eta, sigma_a, g.sin_o_row, g.cos_o_row, p_max=p_max, rule=gauss(order))
     a, b = jax.lax.rsqrt(shape[0]), jnp.sqrt(shape[0])
     if section == "ellipse":
         w = local_direction(g.cos_psi_row, g.sin_psi_row, shape[1])
-        return traced_paths(eta, sigma_a, g.cos_o_row, w, a, b, p_max=p_max, order=order)
+        return traced_paths(eta, sigma_a, g.cos_o_row, w, a, b, p_max=p_max, rule=gauss(order))
     section_ = Ellipse(a, b, None, orientations=orientations_)
     w, e, weight = orientations(section_, jnp.ones_like(g.cos_o_row), jnp.zeros_like(g.cos_o_row))
-    paths = traced_paths(eta, sigma_a, g.cos_o_row, w, e.a, e.b, p_max=p_max, order=order)
+    paths = traced_paths(eta, sigma_a, g.cos_o_row, w, e.a, e.b, p_max=p_max, rule=gauss(order))
     return _merge_orientations(paths, weight)
 
 
@@ -81,7 +81,7 @@ def azimuthal_rows(
     paths = _paths(
         eta, sigma_a, shape, g, order=order, p_max=p_max, section=section, orientations_=orientations_
     )
-    return convolve(paths, g.phi, azimuthal_scale(beta_n), detector=detector)
+    return convolve(paths, g.phi, azimuthal_scale(beta_n), detector=detector, rule=gauss(order))
 
 
 def longitudinal_rows(beta_m, alpha, g: RowGeometry, *, p_max, longitudinal):
