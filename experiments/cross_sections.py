@@ -68,7 +68,7 @@ def caustics_figure():
     """The TRT lobe against the rotation, at low roughness: the caustics move and split."""
     from hairjax._azimuthal import azimuthal_scale
     from hairjax._ellipse import Vec
-    from hairjax._farfield import convolve, traced_paths
+    from hairjax._farfield import convolve, gauss, traced_paths
 
     rotations = np.linspace(0.0, np.pi, 91)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
@@ -82,14 +82,14 @@ def caustics_figure():
             1.0,
             aspect,
             p_max=3,
-            order=16,
-            panels=64,
+            rule=gauss(16, 64),
         )
         trt = convolve(
             paths,
             jnp.broadcast_to(jnp.asarray(PHI), (rotations.size, PHI.size)),
             azimuthal_scale(jnp.asarray(0.05)),
             detector="logistic",
+            rule=gauss(16, 64),
         )[2]
         image = np.log10(np.maximum(np.asarray(trt)[..., 0], 1e-4))
         ax.imshow(image, origin="lower", aspect="auto", cmap="magma", extent=[-180, 180, 0, 180])
@@ -135,7 +135,7 @@ def tracer_figure():
     """The far field's lobes against a histogram of rays traced in 3D (the test's comparison)."""
     from hairjax._azimuthal import azimuthal_scale
     from hairjax._ellipse import Vec
-    from hairjax._farfield import convolve, traced_paths
+    from hairjax._farfield import convolve, gauss, traced_paths
 
     eta, sigma, phi_o, aspect, rotation, n = 1.55, 0.2, 0.4, 0.6, 0.6, 400_000
     s = float(azimuthal_scale(0.05))
@@ -159,10 +159,9 @@ def tracer_figure():
         1.0,
         aspect,
         p_max=3,
-        order=16,
-        panels=256,
+        rule=gauss(16, 256),
     )
-    lobes = convolve(paths, jnp.asarray(PHI), jnp.asarray(s), detector="logistic")
+    lobes = convolve(paths, jnp.asarray(PHI), jnp.asarray(s), detector="logistic", rule=gauss(16, 256))
     fig, ax = plt.subplots(figsize=(8, 4))
     lo, hi = 1.0 / (1.0 + np.exp(np.pi / s)), 1.0 / (1.0 + np.exp(-np.pi / s))
     for p, name in enumerate(("R", "TT", "TRT")):

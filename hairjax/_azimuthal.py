@@ -127,6 +127,27 @@ def detector_density(x, s, kind: str = "logistic", weight=None):
 # which the exit azimuth is linear, through the detector's CDF F and its integral S.
 
 
+@jax.custom_jvp
+def scaled_softplus(y, s):
+    """s log(1 + e^{y/s}), written max(y, 0) + s log(1 + e^{-|y|/s}) (no overflow as s -> 0).
+
+    Derivatives written out, because autodiff of that form is wrong at y = 0 (the max and the
+    |y| there) and cancels in d/ds for large |y|/s:
+    d/dy = sigmoid(y/s),  d/ds = log(1 + e^{-|u|}) + |u| e^{-|u|} / (1 + e^{-|u|}), u = y/s.
+    """
+    return jnp.maximum(y, 0.0) + s * jnp.log1p(jnp.exp(-jnp.abs(y) / s))
+
+
+@scaled_softplus.defjvp
+def _scaled_softplus_jvp(primals, tangents):
+    y, s = primals
+    dy, ds = tangents
+    a = jnp.abs(y) / s
+    e = jnp.exp(-a)
+    d_s = jnp.log1p(e) + a * e / (1.0 + e)
+    return scaled_softplus(y, s), jax.nn.sigmoid(y / s) * dy + d_s * ds
+
+
 def _logistic_period(y, s):
     """(F, S, M) of the trimmed logistic on one period: F(y) = int_{-pi}^{y} D, S(y) = int_{-pi}^{y} F,
     M = F(pi) = 1. With c = 1 / (1 + e^{pi/s}) and Z = tanh(pi / 2s) = 1 - 2c:
@@ -135,10 +156,7 @@ def _logistic_period(y, s):
     c = jax.nn.sigmoid(-PI * inv_s)
     inv_z = 1.0 / jnp.tanh((0.5 * PI) * inv_s)
     f = (jax.nn.sigmoid(y * inv_s) - c) * inv_z
-    # s softplus(y/s) = max(y, 0) + s log(1 + e^{-|y|/s}): the part linear in y does not depend
-    # on s, so that dS/ds does not cancel (u - u sigmoid(u) for large u = y/s).
-    tail = lambda a: s * jnp.log1p(jnp.exp(-a * inv_s))  # noqa: E731
-    big_s = jnp.maximum(y, 0.0) + tail(jnp.abs(y)) - tail(PI) - c * (y + PI)
+    big_s = scaled_softplus(y, s) - scaled_softplus(-PI, s) - c * (y + PI)
     return f, big_s * inv_z, 1.0
 
 
@@ -172,6 +190,23 @@ def detector_cdf(x, s, kind: str = "logistic"):
     return f + n * mass, big_s + mass * n * (PI * n + y + PI)
 
 
+def detector_derivatives(x, s, kind: str = "logistic"):
+    """(D, D', D'') at x in [-pi, pi]. The logistic's from its closed form, with t = tanh(x / 2s):
+    D' = -t D / s and D'' = (3 t^2 - 1) D / (2 s^2) (autodiff through |x| would be wrong at
+    x = 0); the wrapped Gaussian's by nested JVPs."""
+    if kind == "logistic":
+        density = trimmed_logistic(x, s)
+        t = jnp.tanh(0.5 * x / s)
+        return density, -t * density / s, (1.5 * t * t - 0.5) * density / (s * s)
+    ones = jnp.ones_like(x)
+
+    def slope(y):
+        return jax.jvp(lambda z: detector_density(z, s, kind), (y,), (ones,))
+
+    (density, first), (_, second) = jax.jvp(slope, (x,), (ones,))
+    return density, first, second
+
+
 PANEL_TAYLOR = 0.05  # |Delta Phi| / s below which a panel takes the Taylor form (panel_moments)
 
 
@@ -183,8 +218,9 @@ def panel_moments(x0, d_phi, s, kind: str = "logistic"):
         W0 = (F(x0) - F(x1)) / dPhi,   W1 = (S(x0) - S(x1) - dPhi F(x1)) / dPhi^2.
     Both are divided differences that cancel as dPhi -> 0 (a stationary exit azimuth, the
     caustics): below |dPhi| = PANEL_TAYLOR s they take their Taylor forms about the midpoint
-    x_m, W0 = D(x_m) and W1 = D(x_m) / 2 - dPhi D'(x_m) / 12, whose next terms are
-    (dPhi / s)^2 / 48 ~ 5e-5 of D. ``x0`` wrapped to [-pi, pi], |dPhi| <= 2 pi.
+    x_m, W0 = D + dPhi^2 D'' / 24 and W1 = D / 2 - dPhi D' / 12 + dPhi^2 D'' / 48 (D and its
+    derivatives at x_m), whose next terms are below (dPhi / s)^3 / 480 ~ 3e-7 of D.
+    ``x0`` wrapped to [-pi, pi], |dPhi| <= 2 pi.
     """
     small = jnp.abs(d_phi) < PANEL_TAYLOR * s
     d = jnp.where(small, 1.0, d_phi)  # the double where: no 0/0 in the branch not taken
@@ -193,11 +229,12 @@ def panel_moments(x0, d_phi, s, kind: str = "logistic"):
     inv_d = 1.0 / d
     w0 = (f0 - f1) * inv_d
     w1 = (s0 - s1 - d * f1) * (inv_d * inv_d)
-    x_m = wrap_angle(x0 - 0.5 * jnp.where(small, d_phi, 0.0))
-    density, slope = jax.jvp(lambda x: detector_density(x, s, kind), (x_m,), (jnp.ones_like(x_m),))
+    d_t = jnp.where(small, d_phi, 0.0)
+    density, first, second = detector_derivatives(wrap_angle(x0 - 0.5 * d_t), s, kind)
+    curvature = d_t * d_t * second
     return (
-        jnp.where(small, density, w0),
-        jnp.where(small, 0.5 * density - (1.0 / 12.0) * d_phi * slope, w1),
+        jnp.where(small, density + (1.0 / 24.0) * curvature, w0),
+        jnp.where(small, 0.5 * density - (1.0 / 12.0) * d_t * first + (1.0 / 48.0) * curvature, w1),
     )
 
 

@@ -25,7 +25,8 @@ cheapest up, and times the cheapest few that pass with ``jit`` on ``time_pairs``
 fastest measured wins.
 Far field: the search starts at the lowest quadrature order at which the most faithful
 variant (p_max 3 + residual, exact Bessel, float64) passes, and a failing candidate is
-rejected at its first parameter sample over the target (the range's corners come first).
+rejected at its first parameter sample over the target (the range's corners come first);
+the default rule (``order=None``, chosen from beta_n) is a candidate in every variant.
 
 Precision: the reference is computed in float64 whatever the process's setting, inside a
 scoped ``jax.enable_x64(True)`` that leaves the user's global flag as it was. The candidates
@@ -54,7 +55,10 @@ REFERENCE_P_MAX = 3
 BESSELS = ("exact", "mitsuba", "pbrt")
 FAR_ORDERS = (4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 DEFAULT_NEAR = dict(p_max=3, residual=True, longitudinal="exact", order=None, dtype="float64")
-DEFAULT_FAR = dict(p_max=3, residual=True, longitudinal="exact", order=64, dtype="float64")
+DEFAULT_FAR = dict(p_max=3, residual=True, longitudinal="exact", order=None, dtype="float64")
+# The cost model's node count for order=None, whose rule depends on beta_n (64 Gauss-Legendre
+# nodes down to beta_n ~ 0.27, 129 or 257 panel nodes below: hairjax._farfield.FAR_LEVELS).
+ADAPTIVE_PROXY_NODES = 128
 
 
 class ModelConfig(NamedTuple):
@@ -64,7 +68,9 @@ class ModelConfig(NamedTuple):
     p_max: int
     residual: bool
     longitudinal: str
-    order: Optional[int]  # far-field quadrature nodes; None for the near field
+    # far-field Gauss-Legendre nodes, or None: bcsdf_far's default rule, chosen from beta_n;
+    # None for the near field
+    order: Optional[int]
     dtype: str
     # "circle", or the scene's elliptical section evaluated exactly: "ellipse" (a fixed
     # rotation) or "random" (random orientation); the section itself is passed at the call.
@@ -124,7 +130,7 @@ def _proxy_cost(c: ModelConfig) -> float:
     """Relative cost model used only to order the search (the result is timed)."""
     lobes = c.p_max + int(c.residual)
     m = lobes * (1.0 if c.longitudinal == "exact" else 1.15)
-    nodes = 1 if c.field == "near" else c.order
+    nodes = 1 if c.field == "near" else (c.order or ADAPTIVE_PROXY_NODES)
     az = nodes * (0.6 + 1.0 * c.p_max + 0.3 * int(c.residual))
     # The exact elliptical trace: ~2.4x the circle near, ~1.6x far; 16 orientations for the
     # random one (docs/cross_sections.md §9).
@@ -135,7 +141,7 @@ def _proxy_cost(c: ModelConfig) -> float:
 def candidates(field: str, dtypes=("float32", "float64"), sections=("circle",)):
     """Every candidate configuration of ``field`` in ``dtypes`` and ``sections``, cheapest (by
     the cost model) first."""
-    orders = (None,) if field == "near" else FAR_ORDERS
+    orders = (None,) if field == "near" else FAR_ORDERS + (None,)
     out = [
         ModelConfig(field, p, r, b, o, d, s)
         for p in range(1, REFERENCE_P_MAX + 1)
@@ -435,7 +441,7 @@ def select_model(
             if e <= target:  # passed on every sample: its error is complete, reused by the search below
                 errors[faithful], floor_order = e, order
                 break
-        pool = [c for c in pool if floor_order is not None and c.order >= floor_order]
+        pool = [c for c in pool if c.order is None or (floor_order is not None and c.order >= floor_order)]
     for c in pool:
         if len(passing) >= time_best or _proxy_cost(c) > 2.0 * best_proxy:
             break

@@ -555,7 +555,7 @@ def test_far_field_lobes_match_traced_histograms():
     """
     from hairjax._azimuthal import azimuthal_scale
     from hairjax._ellipse import Vec
-    from hairjax._farfield import convolve, traced_paths
+    from hairjax._farfield import convolve, gauss, traced_paths
 
     eta, sigma, theta_o, phi_o, n = 1.55, 0.2, 0.3, 0.4, 200_000
     s = float(azimuthal_scale(0.05))
@@ -587,10 +587,15 @@ def test_far_field_lobes_match_traced_histograms():
                 1.0,
                 aspect,
                 p_max=3,
-                order=16,
-                panels=256,
+                rule=gauss(16, 256),
             )
-            lobes = convolve(paths, jnp.asarray(phi_nodes.ravel()), jnp.asarray(s), detector="logistic")
+            lobes = convolve(
+                paths,
+                jnp.asarray(phi_nodes.ravel()),
+                jnp.asarray(s),
+                detector="logistic",
+                rule=gauss(16, 256),
+            )
             for p in range(3):
                 model = (np.asarray(lobes[p])[:, 0].reshape(phi_nodes.shape) * w8 * half).sum(1)
                 spread = reference.wrap_angle(res.phi_diff[p] + _trimmed_logistic_samples(rng, s, n))

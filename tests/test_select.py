@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from hairjax import HairParams
+from hairjax._farfield import FAR_LEVELS
 from hairjax._select import (
     ModelConfig,
     _proxy_cost,
@@ -80,9 +81,10 @@ def test_dark_hair_needs_fewer_bounces_and_is_cheaper():
 
 @pytest.mark.slow
 def test_rough_far_field_needs_fewer_nodes():
-    """Wide azimuthal lobes are resolved by fewer Gauss-Legendre nodes than the default 64."""
+    """Wide azimuthal lobes are resolved by fewer Gauss-Legendre nodes than the 64 the default
+    rule takes for them (hairjax._farfield.FAR_LEVELS)."""
     sel = _selection("rough", "far", samples=2)
-    assert sel.config.order < sel.default.order
+    assert sel.config.order is not None and sel.config.order < FAR_LEVELS[0][1].order
     assert _held_out_error(sel.config, ROUGH, FAR["pairs"], samples=2) <= 1e-2
 
 
