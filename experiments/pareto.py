@@ -62,6 +62,10 @@ def far_variants():
     for b in ("pbrt", "mitsuba", "gaussian"):
         v[f"quadrature 64 M_p {b}"] = (dict(order=64, longitudinal=b), "float64")
     v["quadrature 64 gaussian detector"] = (dict(order=64, detector="gaussian"), "float64")
+    for dt in ("float32", "float64"):
+        v[f"default (rule from beta_n) {dt}"] = ({}, dt)
+    for k in (64, 128, 256):
+        v[f"panels {k} float64"] = (dict(azimuthal="panels", order=k), "float64")
     v["marschner (exact roots)"] = (dict(azimuthal="marschner"), "float64")
     v["marschner cubic"] = (dict(azimuthal="marschner_cubic"), "float64")
     v["marschner float32"] = (dict(azimuthal="marschner"), "float32")
@@ -79,6 +83,13 @@ def far_ellipse_variants():
     for order in (16, 32, 64, 128, 256, 512):
         for dt in ("float32", "float64"):
             v[f"ellipse quadrature {order} {dt}"] = (dict(order=order, cross_section=ELLIPSE), dt)
+    for dt in ("float32", "float64"):
+        v[f"ellipse default (rule from beta_n) {dt}"] = (dict(cross_section=ELLIPSE), dt)
+    for k in (128, 256, 512):
+        v[f"ellipse panels {k} float64"] = (
+            dict(azimuthal="panels", order=k, cross_section=ELLIPSE),
+            "float64",
+        )
     v["circle of equal area, quadrature 64"] = (dict(order=64), "float64")
     v["marschner eta* (exact roots)"] = (dict(azimuthal="marschner", cross_section=ELLIPSE), "float64")
     return v

@@ -59,14 +59,15 @@ METHODS = {
     "near p_max=1 +residual": ("near", {"p_max": 1}),
     "far quadrature 8": ("far", {"order": 8}),
     "far quadrature 16": ("far", {"order": 16}),
-    "far quadrature 64 (default)": ("far", {}),
+    "far quadrature 64": ("far", {"order": 64}),
+    "far default (rule from beta_n)": ("far", {}),
     "far marschner": ("far", {"azimuthal": "marschner"}),
     "far marschner_cubic": ("far", {"azimuthal": "marschner_cubic"}),
     # The equal-area ellipse of aspect 0.7 at 30 deg (a typical Asian-to-Caucasian hair's
     # range is 0.6-0.9; docs/cross_sections.md), scored against its own float64 reference.
     "near exact, ellipse": ("near", {"cross_section": ELLIPSE}),
-    "far quadrature 64, ellipse": ("far", {"cross_section": ELLIPSE}),
-    "far quadrature 512, ellipse": ("far", {"order": 512, "cross_section": ELLIPSE}),
+    "far quadrature 64, ellipse": ("far", {"order": 64, "cross_section": ELLIPSE}),
+    "far default, ellipse": ("far", {"cross_section": ELLIPSE}),
 }
 
 

@@ -319,11 +319,12 @@ def bcsdf_value_and_grad(
     return checked(value, rules), grad
 
 
-AZIMUTHAL_FAR = ("quadrature", "reference", "marschner", "marschner_cubic")
+AZIMUTHAL_FAR = ("quadrature", "panels", "reference", "marschner", "marschner_cubic")
 
 
 REFERENCE_ORDER, REFERENCE_PANELS = 16, 256
 REFERENCE_RULE = gauss(REFERENCE_ORDER, REFERENCE_PANELS)
+PANELS = 256  # azimuthal="panels" without an order
 
 
 def far_rule(azimuthal: str, order):
@@ -331,6 +332,8 @@ def far_rule(azimuthal: str, order):
     ``order`` nodes, or None (``order=None``: chosen from beta_n, :func:`hairjax._farfield.adaptive_terms`)."""
     if azimuthal == "reference":
         return REFERENCE_RULE
+    if azimuthal == "panels":
+        return OffsetRule("panel", PANELS if order is None else order)
     return None if order is None else gauss(order)
 
 
@@ -385,6 +388,7 @@ def bcsdf_far(
         on 128 or 256 panels (docs/theory.md §7) and stays accurate, to ~3e-3 relative,
         down to beta_n = 0.01, where 64 Gauss nodes alias (docs/stability.md item 8). One rule
         runs per call, the one the smallest beta_n among its samples needs;
+      "panels": the panel rule alone, on ``order`` panels (an even number; default 256);
       "reference": 256 panels of 16 nodes, the high-accuracy reference the others are
         measured against (accurate to ~1e-9 relative for beta_n >= 0.05);
       "marschner" / "marschner_cubic": Marschner 2003's sum over the roots of
@@ -393,9 +397,10 @@ def bcsdf_far(
         so it ignores ``detector`` and beta_n (see :mod:`hairjax._marschner`).
     With an :class:`hairjax.Ellipse` ``cross_section`` the average over h (normalised per
     intercepted width) is of the exactly traced near field (docs/cross_sections.md), with the
-    quadrature modes, whose traced A_p converge far more slowly in ``order`` than the circle's:
-    64 nodes leave errors above 1e-2 in most of the stability map, 512 only at low beta_n
-    (docs/stability.md); the Marschner modes then use Marschner 2003's approximation of an
+    quadrature and panel modes. Its Gauss-Legendre quadrature converges far more slowly in
+    ``order`` than the circle's (64 nodes leave errors above 1e-2 in most of the stability map,
+    docs/stability.md), so ``order=None`` takes the panel rule at every roughness
+    (``hairjax._farfield.TRACED_LEVELS``: 256 panels, 512 below beta_n ~ 0.07); the Marschner modes then use Marschner 2003's approximation of an
     elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
     index replaced by eta* interpolated with cos 2 phi_h (:func:`hairjax._marschner.eccentric_index`).
     Other arguments as :func:`bcsdf`.
@@ -404,6 +409,8 @@ def bcsdf_far(
     choice_option("azimuthal", azimuthal, AZIMUTHAL_FAR)
     if order is not None:
         int_option("order", order, 1)
+        if azimuthal == "panels" and order % 2:
+            raise ValueError(f"order must be an even number of panels with azimuthal='panels', got {order}")
     traced = not isinstance(check_cross_section(cross_section), Circle)
     rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi)
     m = longitudinal_terms(
@@ -411,7 +418,7 @@ def bcsdf_far(
     )
     rule = far_rule(azimuthal, order)
     root_order = 64 if order is None else order  # the Marschner modes' residual lobe (smooth in h)
-    if traced and azimuthal in ("quadrature", "reference"):
+    if traced and azimuthal in ("quadrature", "panels", "reference"):
 
         def evaluate(w, e):
             def make_paths(r):
@@ -454,7 +461,7 @@ def bcsdf_far(
 
         value = over_section(cross_section, params, jnp.asarray(wo), (sin_o, sin_i), evaluate)
         return checked(value, rules + section_rules(cross_section))
-    if azimuthal in ("quadrature", "reference"):
+    if azimuthal in ("quadrature", "panels", "reference"):
         an = far_azimuthal_terms(
             params.eta,
             params.sigma_a,
