@@ -177,65 +177,62 @@ def _gaussian_period(y, s, terms: int = 2):
     return f, big_s, jax.scipy.special.erf((2 * terms + 1) * PI / (sigma * np.sqrt(2.0)))
 
 
-def detector_cdf(x, s, kind: str = "logistic"):
-    """(F, S): the CDF of the detector's periodic extension, F(x) = int_{-pi}^{x} D, and its
-    integral S(x) = int_{-pi}^{x} F, for x in [-3 pi, 3 pi].
+class NodeDetector(NamedTuple):
+    """The detector's quantities at the lobe offsets x = phi - Phi_k of a panel rule's nodes,
+    x wrapped to [-pi, pi]: F(x), S(x) (:func:`node_detector`), D(x) and D'(x), and the
+    period's mass M = F(pi). Each panel reads those of its two end nodes."""
 
-    With x = y + 2 pi n, y in [-pi, pi], and (F, S, M) on one period (M = F(pi); S(pi) = pi M
-    for a detector even in x): F(x) = F(y) + n M and S(x) = S(y) + M n (pi n + y + pi).
-    """
-    n = jnp.round(x * (1.0 / TWO_PI))
-    y = x - TWO_PI * n
-    f, big_s, mass = (_logistic_period if kind == "logistic" else _gaussian_period)(y, s)
-    return f + n * mass, big_s + mass * n * (PI * n + y + PI)
+    x: jnp.ndarray
+    f: jnp.ndarray
+    big_s: jnp.ndarray
+    density: jnp.ndarray
+    slope: jnp.ndarray
+    mass: jnp.ndarray
 
 
-def detector_derivatives(x, s, kind: str = "logistic"):
-    """(D, D', D'') at x in [-pi, pi]. The logistic's from its closed form, with t = tanh(x / 2s):
-    D' = -t D / s and D'' = (3 t^2 - 1) D / (2 s^2) (autodiff through |x| would be wrong at
-    x = 0); the wrapped Gaussian's by nested JVPs."""
+def node_detector(x, s, kind: str = "logistic") -> NodeDetector:
+    """:class:`NodeDetector` at offsets ``x`` in [-pi, pi]: F(x) = int_{-pi}^{x} D and
+    S(x) = int_{-pi}^{x} F of the detector on one period, D, and D' (the logistic's
+    D' = -tanh(x / 2s) D / s in closed form, since autodiff through |x| is wrong at x = 0;
+    the wrapped Gaussian's by a JVP)."""
+    f, big_s, mass = (_logistic_period if kind == "logistic" else _gaussian_period)(x, s)
     if kind == "logistic":
         density = trimmed_logistic(x, s)
-        t = jnp.tanh(0.5 * x / s)
-        return density, -t * density / s, (1.5 * t * t - 0.5) * density / (s * s)
-    ones = jnp.ones_like(x)
-
-    def slope(y):
-        return jax.jvp(lambda z: detector_density(z, s, kind), (y,), (ones,))
-
-    (density, first), (_, second) = jax.jvp(slope, (x,), (ones,))
-    return density, first, second
+        slope = -jnp.tanh(0.5 * x / s) * density / s
+    else:
+        density, slope = jax.jvp(lambda z: wrapped_gaussian(z, s), (x,), (jnp.ones_like(x),))
+    return NodeDetector(x, f, big_s, density, slope, jnp.asarray(mass))
 
 
-PANEL_TAYLOR = 0.05  # |Delta Phi| / s below which a panel takes the Taylor form (panel_moments)
+PANEL_TAYLOR = 0.05  # |Delta Phi| / s below which a panel takes the end-point form (panel_moments)
 
 
-def panel_moments(x0, d_phi, s, kind: str = "logistic"):
-    """(W0, W1) = (int_0^1 D(x0 - t dPhi) dt, int_0^1 t D(x0 - t dPhi) dt): the detector over
-    one panel on which the lobe offset runs linearly from x0 to x0 - dPhi.
+def panel_moments(a: NodeDetector, b: NodeDetector, d_phi, s):
+    """(W0, W1) = (int_0^1 D(x_a - t dPhi) dt, int_0^1 t D(x_a - t dPhi) dt): the detector over
+    one panel from node a to node b, on which the lobe offset runs linearly from x_a by -dPhi
+    (``d_phi`` the unwrapped Phi_b - Phi_a).
 
-    With F and S of :func:`detector_cdf` and x1 = x0 - dPhi:
-        W0 = (F(x0) - F(x1)) / dPhi,   W1 = (S(x0) - S(x1) - dPhi F(x1)) / dPhi^2.
+    The far end x_1 = x_a - dPhi is x_b + 2 pi m, so with the periodic continuation
+    F(x_1) = F(x_b) + m M and S(x_1) = S(x_b) + M m (pi m + x_b + pi):
+        W0 = (F(x_a) - F(x_1)) / dPhi,   W1 = (S(x_a) - S(x_1) - dPhi F(x_1)) / dPhi^2.
     Both are divided differences that cancel as dPhi -> 0 (a stationary exit azimuth, the
-    caustics): below |dPhi| = PANEL_TAYLOR s they take their Taylor forms about the midpoint
-    x_m, W0 = D + dPhi^2 D'' / 24 and W1 = D / 2 - dPhi D' / 12 + dPhi^2 D'' / 48 (D and its
-    derivatives at x_m), whose next terms are below (dPhi / s)^3 / 480 ~ 3e-7 of D.
-    ``x0`` wrapped to [-pi, pi], |dPhi| <= 2 pi.
+    caustics): below |dPhi| = PANEL_TAYLOR s they take the Euler-Maclaurin forms from the two
+    ends, W0 = (D_a + D_b) / 2 + dPhi (D'_b - D'_a) / 12 and
+    W1 = D_b / 2 - (D_b - D_a - dPhi D'_b) / 12, whose errors are of order (dPhi / s)^4 / 720
+    and (dPhi / s)^3 / 180 of D (below 1e-8 and 7e-7).
     """
+    m = jnp.round((a.x - d_phi - b.x) * (1.0 / TWO_PI))
+    f1 = b.f + m * b.mass
+    s1 = b.big_s + b.mass * m * (PI * m + b.x + PI)
     small = jnp.abs(d_phi) < PANEL_TAYLOR * s
     d = jnp.where(small, 1.0, d_phi)  # the double where: no 0/0 in the branch not taken
-    f0, s0 = detector_cdf(x0, s, kind)
-    f1, s1 = detector_cdf(x0 - d, s, kind)
     inv_d = 1.0 / d
-    w0 = (f0 - f1) * inv_d
-    w1 = (s0 - s1 - d * f1) * (inv_d * inv_d)
+    w0 = (a.f - f1) * inv_d
+    w1 = (a.big_s - s1 - d * f1) * (inv_d * inv_d)
     d_t = jnp.where(small, d_phi, 0.0)
-    density, first, second = detector_derivatives(wrap_angle(x0 - 0.5 * d_t), s, kind)
-    curvature = d_t * d_t * second
-    return (
-        jnp.where(small, density + (1.0 / 24.0) * curvature, w0),
-        jnp.where(small, 0.5 * density - (1.0 / 12.0) * d_t * first + (1.0 / 48.0) * curvature, w1),
-    )
+    t0 = 0.5 * (a.density + b.density) + (1.0 / 12.0) * d_t * (b.slope - a.slope)
+    t1 = 0.5 * b.density - (1.0 / 12.0) * (b.density - a.density - d_t * b.slope)
+    return jnp.where(small, t0, w0), jnp.where(small, t1, w1)
 
 
 class Azimuth(NamedTuple):

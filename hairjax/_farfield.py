@@ -15,7 +15,7 @@ evaluated over gamma_i = asin h on a node set (:class:`OffsetRule`) in three ste
      (:func:`detector_matrix`). Geometric convergence while the detector is wider than the
      spacing of the Phi(p, h_k); aliasing once it is narrower (docs/stability.md item 8).
    - ``"panel"``: equal panels in gamma_i, on each of which A_p cos gamma_i and Phi are taken
-     as linear and the detector is integrated exactly (:func:`panel_matrix`), then Richardson
+     as linear and the detector is integrated exactly (:func:`_panels`), then Richardson
      extrapolation against every other node. Second order, whatever the detector's width,
      down to the delta-function limit (docs/theory.md §7).
 3. *Lobe sum*: sum_p M_p [N_p A_p] (:func:`hairjax._bcsdf.lobe_sum`).
@@ -38,7 +38,7 @@ from ._attenuation import (
     residual_from_factors,
     traced_attenuations,
 )
-from ._azimuthal import detector_around_exit, panel_moments
+from ._azimuthal import NodeDetector, detector_around_exit, node_detector, panel_moments
 from ._ellipse import Vec
 from ._ellipse import paths as ellipse_paths
 from ._quadrature import offset_nodes, panel_nodes
@@ -156,29 +156,30 @@ def contract(d, attenuation_p):
     return jnp.einsum("...mk,...kc->...mc", d, attenuation_p)
 
 
-def panel_matrix(phi, exit_azimuth_p, s, detector: str):
-    """The panel rule's detector matrix, (..., M, K + 1): the hat-basis weights of each node.
-
-    On panel j the lobe offset phi - Phi runs linearly from x0 = phi - Phi_j by
-    dPhi_j = Phi_{j+1} - Phi_j (both wrapped), and the linear interpolant of w A between its
-    nodes integrates against the detector to w_j A_j (W0 - W1)_j + w_{j+1} A_{j+1} W1_j
-    (:func:`hairjax._azimuthal.panel_moments`; the trapezoid weights w hold the panel width).
-    """
-    x0 = wrap_angle(phi[..., :, None] - exit_azimuth_p[..., None, :-1])
-    d_phi = wrap_angle(exit_azimuth_p[..., 1:] - exit_azimuth_p[..., :-1])[..., None, :]
-    w0, w1 = panel_moments(x0, d_phi, s, detector)
-    zero = jnp.zeros_like(w1[..., :1])
-    return jnp.concatenate([w0 - w1, zero], -1) + jnp.concatenate([zero, w1], -1)
+def _panels(a: NodeDetector, b: NodeDetector, d_phi, s, attenuation_p):
+    """The panel rule's sum over the panels between the node detectors ``a`` (the panels' first
+    nodes) and ``b`` (their last), (..., M, C): on panel j the linear interpolant of w A
+    integrates against the detector to w_j A_j (W0 - W1)_j + w_{j+1} A_{j+1} W1_j
+    (:func:`hairjax._azimuthal.panel_moments`; the trapezoid weights w hold the panel width)."""
+    w0, w1 = panel_moments(a, b, d_phi, s)
+    return contract(w0 - w1, attenuation_p[..., :-1, :]) + contract(w1, attenuation_p[..., 1:, :])
 
 
 def _panel_term(phi, exit_azimuth_p, attenuation_p, s, detector):
-    """Richardson's (4 T_K - T_{K/2}) / 3 of the panel rule on K and K / 2 panels (every other
-    node, twice the weight): the second-order error cancels where the integrand is resolved."""
-    fine = contract(panel_matrix(phi, exit_azimuth_p, s, detector), attenuation_p)
-    coarse = contract(
-        panel_matrix(phi, exit_azimuth_p[..., ::2], s, detector), 2.0 * attenuation_p[..., ::2, :]
-    )
-    return (4.0 * fine - coarse) * (1.0 / 3.0)
+    """One lobe on the panel rule: Richardson's (4 T_K - T_{K/2}) / 3 of the rule on K panels
+    and on K / 2 (every other node, twice the weight), which cancels the second-order error
+    where the integrand is resolved. The detector is evaluated once per node for both."""
+    x = wrap_angle(phi[..., :, None] - exit_azimuth_p[..., None, :])
+    nodes = node_detector(x, s, detector)
+
+    def rule(k):  # the panels between every k-th node
+        first = jax.tree.map(lambda v: v[..., :-k:k] if v.ndim else v, nodes)
+        last = jax.tree.map(lambda v: v[..., k::k] if v.ndim else v, nodes)
+        q = exit_azimuth_p[..., ::k]
+        d_phi = wrap_angle(q[..., 1:] - q[..., :-1])[..., None, :]
+        return _panels(first, last, d_phi, s, k * attenuation_p[..., ::k, :])
+
+    return (4.0 * rule(1) - rule(2)) * (1.0 / 3.0)
 
 
 def convolve(paths: NodePaths, phi, s, *, detector: str, rule: OffsetRule):

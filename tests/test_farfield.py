@@ -5,6 +5,7 @@ detector density itself, which the closed forms under test do not use) and from 
 reference far field (4,096 Gauss-Legendre nodes in gamma_i).
 """
 
+import functools
 import math
 
 import jax
@@ -20,52 +21,83 @@ from hairjax._safe import wrap_angle
 jax.config.update("jax_enable_x64", True)
 
 
+S_VALUES = np.array([0.002, 0.03, 0.3, 2.0])
+
+
 def _direct_moments(x0, d_phi, s, kind):
-    """int_0^1 (1, t) D(x0 - t dPhi) dt by 4,000 Gauss-Legendre nodes of the density, per case."""
+    """int_0^1 (1, t) D(x0 - t dPhi) dt by 4,000 Gauss-Legendre nodes of the density, per case
+    (the cases along the last axis, broadcast against the scales ``s``)."""
     t, w = np.polynomial.legendre.leggauss(4000)
-    t, w = 0.5 * (t[:, None] + 1.0), 0.5 * w[:, None]
-    x = wrap_angle(jnp.asarray(x0[None, :] - t * d_phi[None, :]))
+    t, w = 0.5 * (t[:, None, None] + 1.0), 0.5 * w[:, None, None]
+    x = wrap_angle(jnp.asarray(x0 - t * d_phi))
     d = np.asarray(_azimuthal.detector_density(x, jnp.asarray(s), kind))
     return np.sum(w * d, 0), np.sum(w * t * d, 0)
 
 
 @pytest.mark.parametrize("kind", ["logistic", "gaussian"])
-@pytest.mark.parametrize("s", [0.002, 0.03, 0.3, 2.0])
-def test_panel_moments_equal_direct_integrals(kind, s):
-    """W0 and W1 of one panel equal the detector integrated numerically, to 1e-7 of the
-    detector's peak, on panels that are narrow and wide against the detector, that cross the
-    wrap at +-pi, and (dPhi below PANEL_TAYLOR s) in the Taylor form."""
+def test_panel_moments_equal_direct_integrals(kind):
+    """W0 and W1 of one panel equal the detector integrated numerically, to 1e-6 of the
+    detector's peak (the end-point forms' truncation is below 7e-7, hairjax._azimuthal.panel_moments), at scales s from 0.002 to 2, on panels that are narrow and wide against
+    the detector, that cross the wrap at +-pi, and (dPhi below PANEL_TAYLOR s) in the Taylor
+    form."""
     rng = np.random.default_rng(3)
-    x0 = np.concatenate([rng.uniform(-math.pi, math.pi, 12), [3.1, -3.1, 0.01, 0.0, 1.0, 0.3 * s]])
-    d_phi = np.concatenate(
-        [rng.uniform(-0.4, 0.4, 12), [-0.2, 0.2, 0.02, 0.9 * _azimuthal.PANEL_TAYLOR * s, 1e-9, 0.04 * s]]
+    s = S_VALUES[:, None]
+    ones = np.ones_like(s)
+    x0 = np.concatenate(
+        [
+            np.broadcast_to(rng.uniform(-math.pi, math.pi, 12), (4, 12)),
+            ones * [3.1, -3.1, 0.01, 0.0, 1.0],
+            0.3 * s,
+        ],
+        -1,
     )
-    w0, w1 = (np.asarray(v) for v in _azimuthal.panel_moments(jnp.asarray(x0), jnp.asarray(d_phi), s, kind))
+    d_phi = np.concatenate(
+        [
+            np.broadcast_to(rng.uniform(-0.4, 0.4, 12), (4, 12)),
+            ones * [-0.2, 0.2, 0.02],
+            0.9 * _azimuthal.PANEL_TAYLOR * s,
+            ones * 1e-9,
+            0.04 * s,
+        ],
+        -1,
+    )
+    s_, d_ = jnp.asarray(s), jnp.asarray(d_phi)
+    a = _azimuthal.node_detector(jnp.asarray(x0), s_, kind)
+    b = _azimuthal.node_detector(wrap_angle(jnp.asarray(x0) - d_), s_, kind)
+    w0, w1 = (np.asarray(v) for v in _azimuthal.panel_moments(a, b, d_, s_))
     e0, e1 = _direct_moments(x0, d_phi, s, kind)
-    peak = float(_azimuthal.detector_density(jnp.asarray(0.0), jnp.asarray(s), kind))
-    np.testing.assert_allclose(w0, e0, rtol=1e-7, atol=1e-7 * peak)
-    np.testing.assert_allclose(w1, e1, rtol=1e-7, atol=1e-7 * peak)
+    peak = np.asarray(_azimuthal.detector_density(jnp.zeros_like(s), jnp.asarray(s), kind))
+    for got, want in ((w0, e0), (w1, e1)):
+        assert np.all(np.abs(got - want) <= 1e-6 * np.maximum(np.abs(want), peak)), np.max(
+            np.abs(got - want) / peak
+        )
 
 
 @pytest.mark.parametrize("kind", ["logistic", "gaussian"])
-def test_detector_cdf_is_the_antiderivative(kind):
-    """dF/dx = D and dS/dx = F on [-3 pi, 3 pi] (autodiff of the closed forms), and F gains
-    the period's mass per turn: the periodic extension the panel rule integrates."""
+def test_node_detector_is_consistent(kind):
+    """dF/dx = D, dS/dx = F and dD/dx = D' on [-pi, pi] (autodiff of the closed forms, the
+    derivatives at x = 0 included), and F(pi) is the period's mass."""
     s = jnp.asarray(0.2)
-    x = jnp.linspace(-3.0 * math.pi, 3.0 * math.pi, 301)
-    f, big_s = _azimuthal.detector_cdf(x, s, kind)
-    df = jax.vmap(jax.grad(lambda v: _azimuthal.detector_cdf(v, s, kind)[0]))(x)
-    ds = jax.vmap(jax.grad(lambda v: _azimuthal.detector_cdf(v, s, kind)[1]))(x)
-    density = _azimuthal.detector_density(wrap_angle(x), s, kind)
-    np.testing.assert_allclose(df, density, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(ds, f, rtol=1e-9, atol=1e-12)
-    f_up, _ = _azimuthal.detector_cdf(x[:101] + 2.0 * math.pi, s, kind)
-    mass = _azimuthal.detector_cdf(jnp.asarray(math.pi), s, kind)[0]
-    np.testing.assert_allclose(f_up - f[:101], mass, rtol=1e-12)
+    x = jnp.linspace(-math.pi, math.pi, 301)
+    nd = _azimuthal.node_detector(x, s, kind)
+
+    def d_dx(name):
+        return jax.vmap(jax.grad(lambda v: getattr(_azimuthal.node_detector(v, s, kind), name)))(x)
+
+    np.testing.assert_allclose(d_dx("f"), nd.density, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(d_dx("big_s"), nd.f, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(d_dx("density"), nd.slope, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(nd.f[-1], nd.mass, rtol=1e-12)
 
 
-def _far(rule, beta_n, sigma_a=0.3):
-    params = hairjax.HairParams(1.55, [sigma_a], 0.3, beta_n, math.radians(2.0))
+def _far(rule, beta_n):
+    return np.asarray(_far_program(rule, jnp.asarray(beta_n)))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _far_program(rule, beta_n):
+    """The far field on one cone (theta_o = 0.2, 91 azimuths) on ``rule``."""
+    params = hairjax.HairParams(1.55, [0.3], 0.3, beta_n, math.radians(2.0))
     t = 0.2
     phi = np.linspace(-math.pi, math.pi, 91)
     wo = jnp.asarray(np.broadcast_to([math.sin(t), math.cos(t), 0.0], (91, 3)))
@@ -80,11 +112,11 @@ def _far(rule, beta_n, sigma_a=0.3):
     an = _bcsdf.far_azimuthal_terms(
         params.eta, params.sigma_a, params.beta_n, so, co, pi_ - po, p_max=3, detector="logistic", rule=rule
     )
-    return np.asarray(_bcsdf.lobe_sum(m, an, True))
+    return _bcsdf.lobe_sum(m, an, True)
 
 
 @pytest.mark.parametrize("beta_n", [0.6, 0.1, 0.01])
-def test_panel_rule_converges_at_second_order_to_the_reference(beta_n):
+def test_panel_rule_converges_to_the_reference(beta_n):
     """The panel rule's error against the reference falls with the panel count, at every
     roughness (where 64 Gauss-Legendre nodes alias, beta_n = 0.1 and 0.01, too), and at 256
     panels is below 5e-3 relative (floor 1e-3 of the peak)."""
