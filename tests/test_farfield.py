@@ -25,13 +25,22 @@ S_VALUES = np.array([0.002, 0.03, 0.3, 2.0])
 
 
 def _direct_moments(x0, d_phi, s, kind):
-    """int_0^1 (1, t) D(x0 - t dPhi) dt by 4,000 Gauss-Legendre nodes of the density, per case
+    """int_0^1 (1, t) D(x0 - t dPhi) dt by 1,000 Gauss-Legendre nodes of the density, per case
     (the cases along the last axis, broadcast against the scales ``s``)."""
-    t, w = np.polynomial.legendre.leggauss(4000)
+    t, w = np.polynomial.legendre.leggauss(1000)
     t, w = 0.5 * (t[:, None, None] + 1.0), 0.5 * w[:, None, None]
-    x = wrap_angle(jnp.asarray(x0 - t * d_phi))
-    d = np.asarray(_azimuthal.detector_density(x, jnp.asarray(s), kind))
+    x = jnp.asarray(x0 - t * d_phi)
+    d = np.asarray(
+        jax.jit(lambda x, s: _azimuthal.detector_density(wrap_angle(x), s, kind))(x, jnp.asarray(s))
+    )
     return np.sum(w * d, 0), np.sum(w * t * d, 0)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _moments(x0, d_phi, s, kind):
+    a = _azimuthal.node_detector(x0, s, kind)
+    b = _azimuthal.node_detector(wrap_angle(x0 - d_phi), s, kind)
+    return _azimuthal.panel_moments(a, b, d_phi, s)
 
 
 @pytest.mark.parametrize("kind", ["logistic", "gaussian"])
@@ -61,10 +70,7 @@ def test_panel_moments_equal_direct_integrals(kind):
         ],
         -1,
     )
-    s_, d_ = jnp.asarray(s), jnp.asarray(d_phi)
-    a = _azimuthal.node_detector(jnp.asarray(x0), s_, kind)
-    b = _azimuthal.node_detector(wrap_angle(jnp.asarray(x0) - d_), s_, kind)
-    w0, w1 = (np.asarray(v) for v in _azimuthal.panel_moments(a, b, d_, s_))
+    w0, w1 = (np.asarray(v) for v in _moments(jnp.asarray(x0), jnp.asarray(d_phi), jnp.asarray(s), kind))
     e0, e1 = _direct_moments(x0, d_phi, s, kind)
     peak = np.asarray(_azimuthal.detector_density(jnp.zeros_like(s), jnp.asarray(s), kind))
     for got, want in ((w0, e0), (w1, e1)):
