@@ -44,6 +44,7 @@ from ._ellipse import paths as ellipse_paths
 from ._farfield import (
     FAR_LEVELS,
     TRACED_LEVELS,
+    TRACED_REFERENCE,
     OffsetRule,
     adaptive_terms,
     circle_paths,
@@ -327,11 +328,12 @@ REFERENCE_RULE = gauss(REFERENCE_ORDER, REFERENCE_PANELS)
 PANELS = 256  # azimuthal="panels" without an order
 
 
-def far_rule(azimuthal: str, order):
-    """The static node set of a far-field call: the reference's panels, Gauss-Legendre of
-    ``order`` nodes, or None (``order=None``: chosen from beta_n, :func:`hairjax._farfield.adaptive_terms`)."""
+def far_rule(azimuthal: str, order, traced: bool = False):
+    """The static node set of a far-field call: the reference's (the circle's, or a traced
+    section's), Gauss-Legendre of ``order`` nodes, panels, or None (``order=None``: chosen from
+    beta_n, :func:`hairjax._farfield.adaptive_terms`)."""
     if azimuthal == "reference":
-        return REFERENCE_RULE
+        return TRACED_REFERENCE if traced else REFERENCE_RULE
     if azimuthal == "panels":
         return OffsetRule("panel", PANELS if order is None else order)
     return None if order is None else gauss(order)
@@ -384,13 +386,14 @@ def bcsdf_far(
       "quadrature" (default): over gamma_i = asin h, with ``order`` Gauss-Legendre nodes, or
         with ``order=None`` (default) on the rule the azimuthal roughness calls for
         (``hairjax._farfield.FAR_LEVELS``): 64 Gauss-Legendre nodes while the logistic scale
-        s >= 0.1 (beta_n >~ 0.27), else the panel rule, which integrates the detector exactly
-        on 128 or 256 panels (docs/theory.md §7) and stays accurate, to ~3e-3 relative,
+        s >= 0.1 (beta_n >~ 0.27), 128 while s >= 0.05 (beta_n >~ 0.18), else the panel rule,
+        which integrates the detector exactly on 128 or 256 panels (docs/theory.md §7) and stays accurate, to ~3e-3 relative,
         down to beta_n = 0.01, where 64 Gauss nodes alias (docs/stability.md item 8). One rule
         runs per call, the one the smallest beta_n among its samples needs;
       "panels": the panel rule alone, on ``order`` panels (an even number; default 256);
-      "reference": 256 panels of 16 nodes, the high-accuracy reference the others are
-        measured against (accurate to ~1e-9 relative for beta_n >= 0.05);
+      "reference": 256 panels of 16 Gauss-Legendre nodes, the high-accuracy reference the
+        others are measured against (accurate to ~1e-9 relative for beta_n >= 0.05, ~1e-4 at
+        0.01); for an elliptical section the panel rule on 4096 panels;
       "marschner" / "marschner_cubic": Marschner 2003's sum over the roots of
         Phi(p, h) = phi (exact roots, or the paper's cubic approximation of gamma_t), with
         its TRT caustic handling; this is the beta_n -> 0 limit (no azimuthal roughness),
@@ -400,7 +403,7 @@ def bcsdf_far(
     quadrature and panel modes. Its Gauss-Legendre quadrature converges far more slowly in
     ``order`` than the circle's (64 nodes leave errors above 1e-2 in most of the stability map,
     docs/stability.md), so ``order=None`` takes the panel rule at every roughness
-    (``hairjax._farfield.TRACED_LEVELS``: 256 panels, 512 below beta_n ~ 0.07); the Marschner modes then use Marschner 2003's approximation of an
+    (``hairjax._farfield.TRACED_LEVELS``: 512 panels, 1024 below beta_n ~ 0.07); the Marschner modes then use Marschner 2003's approximation of an
     elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
     index replaced by eta* interpolated with cos 2 phi_h (:func:`hairjax._marschner.eccentric_index`).
     Other arguments as :func:`bcsdf`.
@@ -416,7 +419,7 @@ def bcsdf_far(
     m = longitudinal_terms(
         params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=p_max, longitudinal=longitudinal
     )
-    rule = far_rule(azimuthal, order)
+    rule = far_rule(azimuthal, order, traced)
     root_order = 64 if order is None else order  # the Marschner modes' residual lobe (smooth in h)
     if traced and azimuthal in ("quadrature", "panels", "reference"):
 

@@ -62,15 +62,24 @@ def gauss(order: int, panels: int = 1) -> OffsetRule:
     return OffsetRule("gauss", order, panels)
 
 
-# The default far field's rules, by the detector's logistic scale s (docs/performance.md §7):
-# (lowest s, rule). Gauss-Legendre of 64 nodes while s >= 0.1 (beta_n >~ 0.27, relative error
-# <~ 1e-4); below, where it aliases, the panel rule, on 128 panels down to s = 0.02
-# (beta_n ~ 0.07) and 256 panels below that (errors <~ 2e-3 and <~ 3e-3 down to beta_n = 0.01).
-FAR_LEVELS = ((0.1, gauss(64)), (0.02, OffsetRule("panel", 128)), (0.0, OffsetRule("panel", 256)))
-# An elliptical section's traced A_p and Phi are not smooth enough in h for Gauss-Legendre
-# (64 nodes are off by ~1e-2 even at beta_n = 0.3): the panel rule at every scale, 256 panels
-# down to s = 0.02 and 512 below (errors <~ 3e-3 and <~ 1e-3 down to beta_n = 0.01).
-TRACED_LEVELS = ((0.02, OffsetRule("panel", 256)), (0.0, OffsetRule("panel", 512)))
+# The default far field's rules, by the detector's logistic scale s (docs/theory.md §7):
+# (lowest s, rule). Gauss-Legendre while it resolves the detector, 64 nodes for s >= 0.1
+# (beta_n >~ 0.27, relative error <~ 1e-4) and 128 for s >= 0.05 (beta_n >~ 0.18); below, where
+# it aliases, the panel rule, on 128 panels down to s = 0.02 (beta_n ~ 0.07) and 256 below that
+# (errors <~ 2e-3 and <~ 3e-3 down to beta_n = 0.01).
+FAR_LEVELS = (
+    (0.1, gauss(64)),
+    (0.05, gauss(128)),
+    (0.02, OffsetRule("panel", 128)),
+    (0.0, OffsetRule("panel", 256)),
+)
+# An elliptical section's traced far field converges far more slowly in Gauss-Legendre (64
+# nodes are off by ~1e-2 even at beta_n = 0.3): the panel rule at every scale, 512 panels down
+# to s = 0.02 and 1024 below (errors <~ 3e-3 against TRACED_REFERENCE down to beta_n = 0.01).
+TRACED_LEVELS = ((0.02, OffsetRule("panel", 512)), (0.0, OffsetRule("panel", 1024)))
+# The elliptical section's reference: 4096 panels (Gauss-Legendre of 4096 nodes aliases on it at
+# beta_n = 0.01 by ~1e-2, where the panel rule on 1024 and 2048 panels agree to ~2e-3).
+TRACED_REFERENCE = OffsetRule("panel", 4096)
 
 
 def rule_nodes(rule: OffsetRule, dtype):
