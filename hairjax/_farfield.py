@@ -77,8 +77,8 @@ FAR_LEVELS = (
 # nodes are off by ~1e-2 even at beta_n = 0.3): the panel rule at every scale, 512 panels down
 # to s = 0.02 and 1024 below (errors <~ 3e-3 against TRACED_REFERENCE down to beta_n = 0.01).
 TRACED_LEVELS = ((0.02, OffsetRule("panel", 512)), (0.0, OffsetRule("panel", 1024)))
-# The elliptical section's reference: 4096 panels (Gauss-Legendre of 4096 nodes aliases on it at
-# beta_n = 0.01 by ~1e-2, where the panel rule on 1024 and 2048 panels agree to ~2e-3).
+# The elliptical section's reference: 4096 panels (Gauss-Legendre converges slowly on it at every
+# roughness, and aliases at low beta_n).
 TRACED_REFERENCE = OffsetRule("panel", 4096)
 
 
