@@ -403,7 +403,7 @@ def bcsdf_far(
     quadrature and panel modes. Its Gauss-Legendre quadrature converges far more slowly in
     ``order`` than the circle's (64 nodes leave errors above 1e-2 in most of the stability map,
     docs/stability.md), so ``order=None`` takes the panel rule at every roughness
-    (``hairjax._farfield.TRACED_LEVELS``: 512 panels, 1024 below beta_n ~ 0.07); the Marschner modes then use Marschner 2003's approximation of an
+    (``hairjax._farfield.TRACED_LEVELS``: 512 panels, 1024 below beta_n ~ 0.55); the Marschner modes then use Marschner 2003's approximation of an
     elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
     index replaced by eta* interpolated with cos 2 phi_h (:func:`hairjax._marschner.eccentric_index`).
     Other arguments as :func:`bcsdf`.

@@ -73,10 +73,11 @@ FAR_LEVELS = (
     (0.02, OffsetRule("panel", 128)),
     (0.0, OffsetRule("panel", 256)),
 )
-# An elliptical section's traced far field converges far more slowly in Gauss-Legendre (64
-# nodes are off by ~1e-2 even at beta_n = 0.3): the panel rule at every scale, 512 panels down
-# to s = 0.02 and 1024 below (errors <~ 3e-3 against TRACED_REFERENCE down to beta_n = 0.01).
-TRACED_LEVELS = ((0.02, OffsetRule("panel", 512)), (0.0, OffsetRule("panel", 1024)))
+# An elliptical section's traced far field converges far more slowly: Gauss-Legendre of 64
+# nodes is off by ~1e-2 even at beta_n = 0.3, and the panel rule converges at about first to
+# second order (max errors 6.7e-2, 2.6e-2 and 5.3e-3 on 256, 512 and 1024 panels at beta_n =
+# 0.2, against TRACED_REFERENCE): 512 panels for s >= 0.3 (beta_n >~ 0.55), 1024 below.
+TRACED_LEVELS = ((0.3, OffsetRule("panel", 512)), (0.0, OffsetRule("panel", 1024)))
 # The elliptical section's reference: 4096 panels (Gauss-Legendre converges slowly on it at every
 # roughness, and aliases at low beta_n).
 TRACED_REFERENCE = OffsetRule("panel", 4096)
