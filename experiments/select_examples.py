@@ -37,7 +37,7 @@ SCENES = {
 def describe(c):
     parts = [f"p_max={c.p_max}" + (" + residual" if c.residual else ""), f"M_p {c.longitudinal}", c.dtype]
     if c.field == "far":
-        parts.insert(1, f"{c.order} nodes")
+        parts.insert(1, "rule from beta_n" if c.order is None else f"{c.order} nodes")
     return ", ".join(parts)
 
 
