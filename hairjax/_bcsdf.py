@@ -387,9 +387,10 @@ def bcsdf_far(
         with ``order=None`` (default) on the rule the azimuthal roughness calls for
         (``hairjax._farfield.FAR_LEVELS``): 64 Gauss-Legendre nodes while the logistic scale
         s >= 0.1 (beta_n >~ 0.27), 128 while s >= 0.05 (beta_n >~ 0.18), else the panel rule,
-        which integrates the detector exactly on 128 or 256 panels (docs/theory.md §7) and stays accurate, to ~3e-3 relative,
-        down to beta_n = 0.01, where 64 Gauss nodes alias (docs/stability.md item 8). One rule
-        runs per call, the one the smallest beta_n among its samples needs;
+        which integrates the detector exactly on 128 or 256 panels (docs/theory.md §7) and
+        stays accurate, to ~6e-3 relative, down to beta_n = 0.01, where 64 Gauss nodes alias
+        (docs/stability.md item 8). One rule runs per call, the one the smallest beta_n among
+        its samples needs;
       "panels": the panel rule alone, on ``order`` panels (an even number; default 256);
       "reference": 256 panels of 16 Gauss-Legendre nodes, the high-accuracy reference the
         others are measured against (accurate to ~1e-9 relative for beta_n >= 0.05, ~1e-4 at
@@ -403,8 +404,9 @@ def bcsdf_far(
     quadrature and panel modes. Its Gauss-Legendre quadrature converges far more slowly in
     ``order`` than the circle's (64 nodes leave errors above 1e-2 in most of the stability map,
     docs/stability.md), so ``order=None`` takes the panel rule at every roughness
-    (``hairjax._farfield.TRACED_LEVELS``: 512 panels, 1024 below beta_n ~ 0.55); the Marschner modes then use Marschner 2003's approximation of an
-    elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
+    (``hairjax._farfield.TRACED_LEVELS``: 512 panels, 1024 below beta_n ~ 0.55), within ~1e-2
+    down to beta_n ~ 0.2 but not converged below (docs/performance.md §7); the Marschner modes
+    then use Marschner 2003's approximation of an elliptical fiber instead, as the paper does: the circle's root sum, with the TRT lobe's
     index replaced by eta* interpolated with cos 2 phi_h (:func:`hairjax._marschner.eccentric_index`).
     Other arguments as :func:`bcsdf`.
     """
