@@ -189,17 +189,25 @@ class NodeDetector(NamedTuple):
     slope: jnp.ndarray
     mass: jnp.ndarray
 
+    def take(self, nodes: slice) -> "NodeDetector":
+        """The same quantities at a subset of the nodes (the last axis); M is per detector."""
+        at = lambda v: v[..., nodes]  # noqa: E731
+        return NodeDetector(
+            at(self.x), at(self.f), at(self.big_s), at(self.density), at(self.slope), self.mass
+        )
+
 
 def node_detector(x, s, kind: str = "logistic") -> NodeDetector:
     """:class:`NodeDetector` at offsets ``x`` in [-pi, pi]: F(x) = int_{-pi}^{x} D and
     S(x) = int_{-pi}^{x} F of the detector on one period, D, and D' (the logistic's
     D' = -tanh(x / 2s) D / s in closed form, since autodiff through |x| is wrong at x = 0;
     the wrapped Gaussian's by a JVP)."""
-    f, big_s, mass = (_logistic_period if kind == "logistic" else _gaussian_period)(x, s)
     if kind == "logistic":
+        f, big_s, mass = _logistic_period(x, s)
         density = trimmed_logistic(x, s)
         slope = -jnp.tanh(0.5 * x / s) * density / s
     else:
+        f, big_s, mass = _gaussian_period(x, s)
         density, slope = jax.jvp(lambda z: wrapped_gaussian(z, s), (x,), (jnp.ones_like(x),))
     return NodeDetector(x, f, big_s, density, slope, jnp.asarray(mass))
 

@@ -47,15 +47,11 @@ from ._safe import PI, safe_atan2, wrap_angle
 
 class OffsetRule(NamedTuple):
     """A node set over h (static): ``kind`` "gauss" (``panels`` Gauss-Legendre panels of
-    ``order`` nodes) or "panel" (``order`` equal panels, order + 1 nodes)."""
+    ``order`` nodes, K = order * panels) or "panel" (``order`` equal panels, K = order + 1)."""
 
     kind: str
     order: int
     panels: int = 1
-
-    @property
-    def size(self) -> int:
-        return self.order * self.panels if self.kind == "gauss" else self.order + 1
 
 
 def gauss(order: int, panels: int = 1) -> OffsetRule:
@@ -84,8 +80,7 @@ TRACED_REFERENCE = OffsetRule("panel", 4096)
 
 
 def rule_nodes(rule: OffsetRule, dtype):
-    """(h, weight, smooth weight) of ``rule``, each (rule.size,): the weights of the lobes'
-    integrals, and those of an integrand smooth in h (the residual lobe; Simpson's for panels)."""
+    """(h, weight, smooth weight) of ``rule``, each (K,): the weights of the lobes' integrals, and those of an integrand smooth in h (the residual lobe; Simpson's for panels)."""
     if rule.kind == "gauss":
         h, weight = offset_nodes(rule.order, rule.panels, dtype)
         return h, weight, weight
@@ -114,15 +109,16 @@ def _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule):
     return h, weight, smooth, sin_r, cos_r, path_factors(h, sin_r, cos_r, eta, sigma_a, channel_axis=True)
 
 
-def _residual_integral(pf, weight, p_max):
-    return jnp.einsum("...kc,k->...c", residual_from_factors(p_max, pf), weight) * (1.0 / (2.0 * PI))
+def _residual_sum(residual, weight):
+    """(1/2) int A_res dh / (2 pi), (..., C), from the residual lobe's A on the nodes (..., K, C)."""
+    return jnp.einsum("...kc,k->...c", residual, weight) * (1.0 / (2.0 * PI))
 
 
 def residual_term(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int):
     """:attr:`NodePaths.residual` alone (the far field of the residual lobe, smooth in h), on
     Gauss-Legendre of ``order`` nodes."""
     *_, smooth, _, _, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, gauss(order))
-    return _residual_integral(pf, smooth, p_max)
+    return _residual_sum(residual_from_factors(p_max, pf), smooth)
 
 
 def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, rule: OffsetRule) -> NodePaths:
@@ -134,7 +130,7 @@ def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, rule: Of
     h, weight, smooth, sin_r, cos_r, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule)
     attenuation = [attenuation_from_factors(p, pf) * weight[:, None] for p in range(p_max)]
     exit_azimuth = [exit_azimuth_kernel(p, h, sin_r, cos_r, eta) for p in range(p_max)]
-    return NodePaths(attenuation, exit_azimuth, _residual_integral(pf, smooth, p_max))
+    return NodePaths(attenuation, exit_azimuth, _residual_sum(residual_from_factors(p_max, pf), smooth))
 
 
 def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, rule: OffsetRule) -> NodePaths:
@@ -151,9 +147,7 @@ def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, rule: Offset
     lobes, residual = traced_attenuations(paths, sigma_a, channel_axis=True)
     attenuation = [a_p * weight[:, None] for a_p in lobes]
     exit_azimuth = [safe_atan2(e.z, e.y) for e in paths.exit]
-    return NodePaths(
-        attenuation, exit_azimuth, jnp.einsum("...kc,k->...c", residual, smooth) * (1.0 / (2.0 * PI))
-    )
+    return NodePaths(attenuation, exit_azimuth, _residual_sum(residual, smooth))
 
 
 def detector_matrix(phi, exit_azimuth_p, s, detector: str):
@@ -183,8 +177,7 @@ def _panel_term(phi, exit_azimuth_p, attenuation_p, s, detector):
     nodes = node_detector(x, s, detector)
 
     def rule(k):  # the panels between every k-th node
-        first = jax.tree.map(lambda v: v[..., :-k:k] if v.ndim else v, nodes)
-        last = jax.tree.map(lambda v: v[..., k::k] if v.ndim else v, nodes)
+        first, last = nodes.take(slice(None, -k, k)), nodes.take(slice(k, None, k))
         q = exit_azimuth_p[..., ::k]
         d_phi = wrap_angle(q[..., 1:] - q[..., :-1])[..., None, :]
         return _panels(first, last, d_phi, s, k * attenuation_p[..., ::k, :])
@@ -221,6 +214,4 @@ def adaptive_terms(make_paths, phi, s, *, detector: str, levels=FAR_LEVELS):
         (lambda rule=rule: convolve(make_paths(rule), phi, s, detector=detector, rule=rule))
         for _, rule in levels
     ]
-    if len(branches) == 1:
-        return branches[0]()
     return jax.lax.switch(index, branches)
