@@ -1,9 +1,11 @@
 """Speed against accuracy: every method variant, error vs time, with the Pareto front.
 
 Error: |f - f_ref| / max(|f_ref|, 1e-3) over channels, probe pairs and parameter sets
-(max and median reported; the plot uses the max), f_ref = the library's model at high
-accuracy (far field: ``bcsdf_far(azimuthal="reference")``, near field: ``bcsdf`` defaults,
-both float64 with the exact Bessel function and p_max = 3 plus the residual).
+(max and median reported; the plot uses the max). For the circle f_ref is the converged model
+(:mod:`hairjax.converged`: explicit lobes until the paths left carry 1e-8 of the light, exact
+Bessel, float64, the far field on the 256 x 16-node reference rule), so the error of every
+variant includes that of its model, the residual lobe's shape above all (docs/models.md, "The
+converged model").
 Time: ns per evaluation of the jitted variant on 2^15 random pairs (median of 3), this
 machine, default XLA flags.
 
@@ -56,8 +58,9 @@ def far_variants():
     for order in (4, 8, 16, 32, 64, 128):
         for dt in ("float32", "float64"):
             v[f"quadrature {order} {dt}"] = (dict(order=order), dt)
-    for p in (1, 2):
+    for p in (1, 2, 4, 8, 16):
         v[f"quadrature 64 p_max={p}"] = (dict(order=64, p_max=p), "float64")
+    v["reference rule (p_max=3)"] = (dict(azimuthal="reference"), "float64")
     v["quadrature 64 no residual"] = (dict(order=64, residual=False), "float64")
     for b in ("pbrt", "mitsuba", "gaussian"):
         v[f"quadrature 64 M_p {b}"] = (dict(order=64, longitudinal=b), "float64")
@@ -108,7 +111,7 @@ def near_variants():
     for dt in ("float32", "float64"):
         for b in ("exact", "pbrt", "mitsuba", "gaussian"):
             v[f"M_p {b} {dt}"] = (dict(longitudinal=b), dt)
-        for p in (1, 2):
+        for p in (1, 2, 4, 8, 16):
             v[f"p_max={p} {dt}"] = (dict(p_max=p), dt)
         v[f"no residual {dt}"] = (dict(residual=False), dt)
         v[f"gaussian detector {dt}"] = (dict(detector="gaussian"), dt)
@@ -137,10 +140,12 @@ def fn_for(field, kw):
 def measure(field, variants, section=None):
     """Error against the reference of ``section`` (None: the circle) and time of every variant."""
     wo, wi, h = pairs(512, 0)
-    ref_kw = dict(azimuthal="reference") if field == "far" else {}
-    if section is not None:
-        ref_kw["cross_section"] = section
-    ref_fn = fn_for(field, ref_kw)
+    if section is None:
+        converged = hairjax.converged.bcsdf_far if field == "far" else hairjax.converged.bcsdf
+        ref_fn = jax.jit(lambda p, a, b, c: converged(p, a, b) if field == "far" else converged(p, a, b, c))
+    else:
+        ref_kw = dict(azimuthal="reference") if field == "far" else {}
+        ref_fn = fn_for(field, dict(ref_kw, cross_section=section))
     refs = {
         k: np.asarray(ref_fn(params(d, jnp.float64), jnp.asarray(wo), jnp.asarray(wi), jnp.asarray(h)))
         for k, d in PARAM_SETS.items()
@@ -205,7 +210,8 @@ def plot(field, rows, path, section=None):
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("time per evaluation [ns] (2-core CPU, jit, 2^15 pairs)")
-    ax.set_ylabel("max relative error vs reference (floor 1e-3)")
+    ref = "its own reference" if section is not None else "the converged model"
+    ax.set_ylabel(f"max relative error vs {ref} (floor 1e-3)")
     what = f"{'bcsdf_far' if field == 'far' else 'bcsdf (near field)'}"
     where = "" if section is None else f", ellipse aspect {ASPECT} at {math.degrees(ROTATION):.0f} deg"
     ax.set_title(f"hairjax {what}{where}: error vs time")

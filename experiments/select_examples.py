@@ -3,7 +3,8 @@
 For each scene (a range of parameters) and field, asks for tolerance 1e-2 and prints the
 chosen configuration, its probe error and measured cost against the library's default, then
 checks the choice on held-out parameters drawn from the same range (seed 99) against the
-high-accuracy reference. Writes docs/figures/select_table.md. Timings: jit, 2^16 pairs
+reference (the converged model, hairjax.converged); a scene for which no candidate is within
+the tolerance is listed with the refusal. Writes docs/figures/select_table.md. Timings: jit, 2^16 pairs
 (near) / 2^12 (far), this machine, default XLA flags; compare within one run only. Run::
 
     python experiments/select_examples.py
@@ -49,14 +50,29 @@ def held_out_error(config, ranges):
 
 
 def main():
-    rows = []
+    rows, refusals = [], []
     t0 = time.perf_counter()
     for field in ("near", "far"):
         for name, ranges in SCENES.items():
             time_pairs = 1 << 16 if field == "near" else 1 << 12
-            sel = hairjax.select_model(
-                TOLERANCE, params=ranges, field=field, samples=4, pairs=192, time_pairs=time_pairs
-            )
+            try:
+                sel = hairjax.select_model(
+                    TOLERANCE, params=ranges, field=field, samples=4, pairs=192, time_pairs=time_pairs
+                )
+            except ValueError as err:  # no candidate reaches the tolerance: say so in the table
+                print(f"{field:4s} {name:14s} -> refused: {err}", flush=True)
+                rows.append(
+                    (
+                        field,
+                        name,
+                        "none (refused: see below)",
+                        *([float("nan")] * 3),
+                        "",
+                        *([float("nan")] * 2),
+                    )
+                )
+                refusals.append(f"- {field} field, {name}: {err}")
+                continue
             held = held_out_error(sel.config, ranges)
             rows.append(
                 (
@@ -88,6 +104,12 @@ def main():
             f.write(
                 f"| {field} | {name} | {chosen} | {e:.1e} | {held:.1e} | {cost:.1f} | {dflt} | {de:.1e} | {dc:.1f} | "
                 f"{dc / cost:.2f}x |\n"
+            )
+        if refusals:
+            f.write(
+                "\nRefused (no candidate, up to p_max = 16, within the tolerance):\n\n"
+                + "\n".join(refusals)
+                + "\n"
             )
     print(f"wrote {OUT} ({seconds:.0f} s)")
 

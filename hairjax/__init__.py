@@ -4,6 +4,7 @@ from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _version
 
 from . import _compile
+from . import converged as converged
 from . import export as export
 from . import io as io
 from ._attenuation import attenuation as attenuation

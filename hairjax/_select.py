@@ -6,16 +6,20 @@ or :func:`hairjax.bcsdf_far` (far field) against a high-accuracy reference, and 
 cheapest one whose error stays under the tolerance, with its error and measured cost.
 
 Candidates (the knobs that trade accuracy for time):
-  p_max (explicit lobes, 1..3, the rest going to the residual), the residual lobe on/off, the Bessel function of M_p
-  ("exact", or pbrt's / Mitsuba's cheaper approximations), the far-field quadrature order,
-  and the precision (float32 / float64); for an elliptical scene (``cross_section``), also the
-circle of equal area in its place (``section="circle"``), which is cheaper and, for a nearly
-round fiber, within the tolerance (docs/cross_sections.md §8).
-Reference: the library's model (Chiang 2016: p_max = 3 explicit lobes plus the residual) at
-high accuracy: exact Bessel, float64, and (far field) the 256 x 16-node composite rule.
-p_max > 3 is a different model (explicit lobes replace part of the uniform residual; the
-pointwise difference is large, ``docs/performance.md``), as are Marschner's root sum and the
-Gaussian M_p / detector: none of them is a candidate.
+  p_max (explicit lobes, :data:`P_MAX_CANDIDATES` = 1 to 16, the rest going to the residual),
+  the residual lobe on/off, the Bessel function of M_p ("exact", or pbrt's / Mitsuba's cheaper
+  approximations), the far-field quadrature order, and the precision (float32 / float64); for
+  an elliptical scene (``cross_section``), also the circle of equal area in its place
+  (``section="circle"``), which is cheaper and, for a nearly round fiber, within the tolerance
+  (docs/cross_sections.md §8).
+Reference: for the circle, the converged model (:mod:`hairjax.converged`: explicit lobes until
+the paths left carry 1e-8 of the light, exact Bessel, float64, the far field on the 256 x
+16-node reference rule), so that the residual lobe's shape counts as the error it is
+(docs/models.md, "The converged model"); the default p_max = 3 passes only where the fiber
+absorbs enough. For an ellipse, which the converged model does not cover, the section's own
+model at p_max = 3 plus the residual (exact trace, the 4096-panel far-field rule), and the
+candidates stop at p_max = 3. Marschner's root sum and the Gaussian M_p / detector are not
+candidates.
 
 Error: max over channels, probe pairs and parameter samples of
 |f - f_ref| / max(|f_ref|, floor), floor = 1e-3 by default (about 1 % of the uniform bracket
@@ -23,9 +27,10 @@ Error: max over channels, probe pairs and parameter samples of
 model, evaluates errors (one jitted program per candidate, on a small probe set) from the
 cheapest up, and times the cheapest few that pass with ``jit`` on ``time_pairs`` pairs; the
 fastest measured wins.
-Far field: the search starts at the lowest quadrature order at which the most faithful
-variant (p_max 3 + residual, exact Bessel, float64) passes, and a failing candidate is
-rejected at its first parameter sample over the target (the range's corners come first);
+The search starts at the fewest explicit lobes at which the most faithful variant (residual
+lobe, exact Bessel, the highest precision, far field on the default rule) passes, and, in the
+far field, at the lowest quadrature order at which that variant passes; a failing candidate
+is rejected at its first parameter sample over the target (the range's corners come first);
 the default rule (``order=None``, chosen from beta_n) is a candidate in every variant.
 
 Precision: the reference is computed in float64 whatever the process's setting, inside a
@@ -45,13 +50,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _compile, _validate
+from . import _compile, _validate, converged
 from ._bcsdf import bcsdf, bcsdf_far
 from ._cross_section import Circle, Ellipse, check_cross_section
 from ._params import FIELDS, HairParams
 from ._tuning import SELECT_PROGRAMS
 
-REFERENCE_P_MAX = 3
+P_MAX_CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16)
+SECTION_P_MAX = 3  # an elliptical scene's reference and largest candidate (module docstring)
 BESSELS = ("exact", "mitsuba", "pbrt")
 FAR_ORDERS = (4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 DEFAULT_NEAR = dict(p_max=3, residual=True, longitudinal="exact", order=None, dtype="float64")
@@ -138,13 +144,17 @@ def _proxy_cost(c: ModelConfig) -> float:
     return (m + az) * section * (0.7 if c.dtype == "float32" else 1.0)
 
 
+def _p_values(sections):
+    return P_MAX_CANDIDATES if sections == ("circle",) else tuple(range(1, SECTION_P_MAX + 1))
+
+
 def candidates(field: str, dtypes=("float32", "float64"), sections=("circle",)):
     """Every candidate configuration of ``field`` in ``dtypes`` and ``sections``, cheapest (by
     the cost model) first."""
     orders = (None,) if field == "near" else FAR_ORDERS + (None,)
     out = [
         ModelConfig(field, p, r, b, o, d, s)
-        for p in range(1, REFERENCE_P_MAX + 1)
+        for p in _p_values(sections)
         for r in (True, False)
         for b in BESSELS
         for o in orders
@@ -187,11 +197,14 @@ def _reference_program(field):
     def reference(params, wo, wi, h, section):
         params, section = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), (params, section))
         wo, wi = jnp.asarray(wo, jnp.float64), jnp.asarray(wi, jnp.float64)
-        if field == "near":
-            return bcsdf(
-                params, wo, wi, jnp.asarray(h, jnp.float64), p_max=REFERENCE_P_MAX, cross_section=section
+        h = jnp.asarray(h, jnp.float64)
+        if isinstance(section, Circle):  # the converged model (module docstring)
+            return (
+                converged.bcsdf(params, wo, wi, h) if field == "near" else converged.bcsdf_far(params, wo, wi)
             )
-        return bcsdf_far(params, wo, wi, p_max=REFERENCE_P_MAX, azimuthal="reference", cross_section=section)
+        if field == "near":
+            return bcsdf(params, wo, wi, h, p_max=SECTION_P_MAX, cross_section=section)
+        return bcsdf_far(params, wo, wi, p_max=SECTION_P_MAX, azimuthal="reference", cross_section=section)
 
     return jax.jit(reference)
 
@@ -427,20 +440,27 @@ def select_model(
     best_proxy = math.inf
     errors = {}
     pool = candidates(field, dtypes, sections)
-    if field == "far":
-        # The quadrature order sets the far field's error floor (aliasing of narrow lobes): an
-        # order at which the most faithful variant (all lobes, exact Bessel, float64) fails
-        # is not searched with cruder variants, whose lobe errors come on top. This skips
-        # most of the candidates, each one far-field compile and call or more.
-        floor_order = None
-        for order in FAR_ORDERS:
-            faithful = ModelConfig("far", REFERENCE_P_MAX, True, "exact", order, dtypes[-1], kind)
+
+    def faithful_error(p_max, order):
+        """The most faithful variant's error at (p_max, order); kept in ``errors`` if it passed."""
+        c = ModelConfig(field, p_max, True, "exact", order, dtypes[-1], kind)
+        if c not in errors:
             e = model_error(
-                faithful, params_list, wo, wi, h, refs, floor=floor, stop_above=target, cross_section=section
+                c, params_list, wo, wi, h, refs, floor=floor, stop_above=target, cross_section=section
             )
-            if e <= target:  # passed on every sample: its error is complete, reused by the search below
-                errors[faithful], floor_order = e, order
-                break
+            if e > target:
+                return e
+            errors[c] = e  # passed on every sample: its error is complete, reused by the search
+        return errors[c]
+
+    # The number of explicit lobes and (far field) the quadrature order set the error floors
+    # (the residual lobe's shape; aliasing of narrow lobes): no cruder variant passes where
+    # the most faithful one fails, so the search skips those p_max and orders, most of the
+    # candidates (each a compile and call or more).
+    p_floor = next((p for p in _p_values(sections) if faithful_error(p, None) <= target), None)
+    pool = [c for c in pool if p_floor is not None and c.p_max >= p_floor]
+    if field == "far" and p_floor is not None:
+        floor_order = next((o for o in FAR_ORDERS if faithful_error(p_floor, o) <= target), None)
         pool = [c for c in pool if c.order is None or (floor_order is not None and c.order >= floor_order)]
     for c in pool:
         if len(passing) >= time_best or _proxy_cost(c) > 2.0 * best_proxy:
@@ -465,7 +485,11 @@ def select_model(
                 "(jax.config.update('jax_enable_x64', True) at startup)"
             )
         )
-        raise ValueError(f"no candidate reaches {target:.2e} (safety * tolerance) on these parameters{hint}")
+        raise ValueError(
+            f"no candidate reaches {target:.2e} (safety * tolerance) on these parameters, up to "
+            f"p_max = {_p_values(sections)[-1]} explicit lobes{hint}; for lighter fibers than that "
+            "allows, use the converged model itself (hairjax.converged)"
+        )
     # The library's default: its default options on the scene's own section.
     dflt = ModelConfig(
         field, **dict(DEFAULT_NEAR if field == "near" else DEFAULT_FAR, dtype=dtypes[-1]), section=kind

@@ -1,9 +1,10 @@
 """hairjax.select_model: the selected configuration meets the target on held-out parameters,
 and is cheaper than the default when the scene allows (dark hair: fewer bounces).
 
-Expected values: the error of the selected configuration against the float64 exact-Bessel
-reference (the library's model at high accuracy), re-measured on parameters and directions
-not used in the selection. Selections with the same arguments are made once per process,
+Expected values: the error of the selected configuration against the reference (for the
+circle the converged model, hairjax.converged: explicit lobes until the paths left carry 1e-8
+of the light, float64, exact Bessel), re-measured on parameters and directions not used in
+the selection. Selections with the same arguments are made once per process,
 and the held-out sets have the selection's shapes, so that the candidates' compiled
 programs serve both.
 """
@@ -60,7 +61,7 @@ def _held_out_error(config, ranges, pairs, samples=3):
     return worst
 
 
-@pytest.mark.parametrize("name", ["dark", "blond"])
+@pytest.mark.parametrize("name", ["dark", "brown"])
 def test_selection_meets_target_on_held_out_parameters(name):
     """The near-field choice meets 0.5 tol on its probe set and tol on held-out parameters
     and directions: 5 draws (as many as the selection's 2 corners and 3 draws, one shape)
@@ -69,6 +70,23 @@ def test_selection_meets_target_on_held_out_parameters(name):
     sel = _selection(name, "near")
     assert sel.error <= 0.5 * tol
     assert _held_out_error(sel.config, RANGES[name], NEAR["pairs"], samples=5) <= tol
+
+
+def test_light_hair_near_field_is_refused_with_the_way_out():
+    """Blond fibers (sigma_a 0.05 to 0.4) leave light in narrow lobes through many more paths
+    than 16: against the converged model no candidate reaches 1e-2 pointwise in the near field
+    (16 explicit lobes are off by ~1e-2 at sigma_a = 0.3 eumelanin, docs/models.md), and the
+    refusal names the converged model as the model to use."""
+    with pytest.raises(ValueError, match=r"p_max = 16 .*hairjax\.converged"):
+        select_model(1e-2, params=BLOND, **NEAR)
+
+
+def test_brown_hair_needs_more_lobes_than_the_default():
+    """The default p_max = 3 gives every path beyond TRT to a uniform lobe, which is off by
+    O(1) pointwise for brown hair against the converged model (docs/models.md): the selection
+    takes more explicit lobes, and reports the default's error as over the tolerance."""
+    sel = _selection("brown", "near")
+    assert sel.config.p_max > sel.default.p_max and sel.default_error > 1e-2
 
 
 def test_dark_hair_needs_fewer_bounces_and_is_cheaper():
