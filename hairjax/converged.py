@@ -56,7 +56,10 @@ def _options(tol, max_lobes):
     int_option("max_lobes", max_lobes, HEAD)
 
 
-def _float64(params, *arrays):
+def _setup(params, wo, wi, h, tol, max_lobes):
+    """The options checked; the inputs in float64; the validation rules, the angles and the
+    longitudinal terms [M_0, M_1, M_2, M_{>=3}] (exact Bessel)."""
+    _options(tol, max_lobes)
     if not jax.config.read("jax_enable_x64"):
         raise ValueError(
             "the converged model computes in float64, which needs jax_enable_x64: call "
@@ -64,7 +67,13 @@ def _float64(params, *arrays):
             "`with jax.enable_x64(True):`"
         )
     cast = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
-    return jax.tree_util.tree_map(cast, params), *(cast(a) for a in arrays)
+    params, wo, wi = jax.tree_util.tree_map(cast, params), cast(wo), cast(wi)
+    h = None if h is None else cast(h)
+    rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
+    m = longitudinal_terms(
+        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=HEAD, longitudinal="exact"
+    )
+    return params, h, rules, sin_o, cos_o, phi, m
 
 
 def azimuthal_terms(pf, weight, lobe, integrate, *, tol, max_lobes):
@@ -125,12 +134,7 @@ def bcsdf(
     Arguments as :func:`hairjax.bcsdf`; ``tol``: the share of the light that the paths not
     summed may carry at the stop; ``max_lobes``: the most lobes summed (the rest stays uniform).
     """
-    _options(tol, max_lobes)
-    params, wo, wi, h = _float64(params, wo, wi, h)
-    rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi, h)
-    m = longitudinal_terms(
-        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=HEAD, longitudinal="exact"
-    )
+    params, h, rules, sin_o, cos_o, phi, m = _setup(params, wo, wi, h, tol, max_lobes)
     pf = absorb(path_geometry(h, sin_o, cos_o, params.eta), params.sigma_a, channel_axis=True)
     gamma_i, gamma_t = _angles(h, sin_o, cos_o, params.eta)
     s = azimuthal_scale(params.beta_n)
@@ -157,12 +161,7 @@ def bcsdf_far(
     :func:`hairjax.bcsdf_far` (``azimuthal="reference"``: 256 panels of 16 Gauss-Legendre
     nodes in gamma_i) for every lobe; the stop reads the tail integrated over h.
     """
-    _options(tol, max_lobes)
-    params, wo, wi = _float64(params, wo, wi)
-    rules, sin_o, cos_o, sin_i, cos_i, phi = _prepare(params, wo, wi)
-    m = longitudinal_terms(
-        params.beta_m, params.alpha, sin_o, cos_o, sin_i, cos_i, p_max=HEAD, longitudinal="exact"
-    )
+    params, _, rules, sin_o, cos_o, phi, m = _setup(params, wo, wi, None, tol, max_lobes)
     h, weight, *_ = rule_nodes(REFERENCE_RULE, sin_o.dtype)
     sin_r, cos_r = sin_o[..., None], cos_o[..., None]  # a node axis K after the samples'
     pf = absorb(path_geometry(h, sin_r, cos_r, params.eta), params.sigma_a, channel_axis=True)

@@ -35,6 +35,7 @@ DARK = dict(sigma_a=((3.0, 5.0, 8.0), (5.0, 8.0, 12.0)), beta_m=(0.2, 0.4), beta
 BLOND = dict(sigma_a=((0.05, 0.1, 0.2), (0.1, 0.2, 0.4)), beta_m=(0.15, 0.3), beta_n=(0.2, 0.4))
 ROUGH = dict(beta_m=(0.5, 0.7), beta_n=(0.6, 0.8))
 BROWN = dict(sigma_a=((0.4, 0.7, 1.3), (0.7, 1.1, 2.2)), beta_m=(0.25, 0.4), beta_n=(0.25, 0.45))
+WHITE = dict(sigma_a=((0.0, 0.0, 0.0), (0.02, 0.03, 0.05)), beta_m=(0.2, 0.3), beta_n=(0.2, 0.3))
 RANGES = {"dark": DARK, "blond": BLOND, "rough": ROUGH, "brown": BROWN}
 # Near field: 3 parameter samples of 128 pairs; far field: 192 pairs (timed on the probe's
 # own shape, so that timing reuses the error search's programs).
@@ -72,13 +73,13 @@ def test_selection_meets_target_on_held_out_parameters(name):
     assert _held_out_error(sel.config, RANGES[name], NEAR["pairs"], samples=5) <= tol
 
 
-def test_light_hair_near_field_is_refused_with_the_way_out():
-    """Blond fibers (sigma_a 0.05 to 0.4) leave light in narrow lobes through many more paths
-    than 16: against the converged model no candidate reaches 1e-2 pointwise in the near field
-    (16 explicit lobes are off by ~1e-2 at sigma_a = 0.3 eumelanin, docs/models.md), and the
-    refusal names the converged model as the model to use."""
+def test_white_hair_near_field_is_refused_with_the_way_out():
+    """Nearly white fibers (sigma_a 0 to 0.05) leave light in narrow lobes through many more
+    paths than 16: against the converged model no candidate reaches 1e-2 pointwise in the near
+    field (16 explicit lobes are off by 0.2 at sigma_a = 0, docs/models.md), and the refusal
+    names the converged model as the model to use."""
     with pytest.raises(ValueError, match=r"p_max = 16 .*hairjax\.converged"):
-        select_model(1e-2, params=BLOND, **NEAR)
+        select_model(1e-2, params=WHITE, **NEAR)
 
 
 def test_brown_hair_needs_more_lobes_than_the_default():
