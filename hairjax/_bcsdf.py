@@ -343,7 +343,8 @@ def azimuthal_far_terms(make_paths, phi, beta_n, *, rule, detector, levels=FAR_L
     """[(1/2) int A_p N_p dh] per lobe (+ residual), each (..., C), one sample per row:
     ``make_paths(rule)`` on ``rule``, or on the rule of ``levels`` beta_n calls for if ``rule`` is None."""
     phi = jnp.asarray(phi)[..., None]
-    s = azimuthal_scale(beta_n)
+    # (per-sample) scales meet the detector's (M, K) matrix after the samples' axes
+    s = azimuthal_scale(jnp.asarray(beta_n)[..., None, None])
     if rule is None:
         terms = adaptive_terms(make_paths, phi, s, detector=detector, levels=levels)
     else:
@@ -381,8 +382,10 @@ def bcsdf_far(
 ) -> BCSDFValue:
     """Far-field BCSDF: :func:`bcsdf` averaged over h in [-1, 1], shape (..., C).
 
-    What a detector far from a uniformly lit fiber sees. ``azimuthal`` selects how the
-    average over h is done:
+    What a detector far from a uniformly lit fiber sees. As in :func:`bcsdf`, every
+    parameter field may be batched per sample (broadcast against the directions' leading
+    axes; sigma_a's last axis is the channel). ``azimuthal`` selects how the average over h
+    is done:
       "quadrature" (default): over gamma_i = asin h, with ``order`` Gauss-Legendre nodes, or
         with ``order=None`` (default) on the rule the azimuthal roughness calls for
         (``hairjax._farfield.FAR_LEVELS``): 64 Gauss-Legendre nodes while the logistic scale

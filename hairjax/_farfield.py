@@ -105,8 +105,10 @@ class NodePaths(NamedTuple):
 def _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule):
     """The nodes h (K,), both weights (K,), and the path factors on the nodes, (..., K, C)."""
     h, weight, smooth = rule_nodes(rule, jnp.result_type(sin_theta_o, eta))
+    # The node axis K follows the rows' axes, on the angles and on (per-row) eta and sigma_a.
     sin_r, cos_r = jnp.asarray(sin_theta_o)[..., None], jnp.asarray(cos_theta_o)[..., None]
-    return h, weight, smooth, sin_r, cos_r, path_factors(h, sin_r, cos_r, eta, sigma_a, channel_axis=True)
+    eta_r, sigma_a_r = jnp.asarray(eta)[..., None], jnp.asarray(sigma_a)[..., None, :]
+    return h, weight, smooth, sin_r, cos_r, path_factors(h, sin_r, cos_r, eta_r, sigma_a_r, channel_axis=True)
 
 
 def _residual_sum(residual, weight):
@@ -129,7 +131,9 @@ def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, rule: Of
     """
     h, weight, smooth, sin_r, cos_r, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule)
     attenuation = [attenuation_from_factors(p, pf) * weight[:, None] for p in range(p_max)]
-    exit_azimuth = [exit_azimuth_kernel(p, h, sin_r, cos_r, eta) for p in range(p_max)]
+    exit_azimuth = [
+        exit_azimuth_kernel(p, h, sin_r, cos_r, jnp.asarray(eta)[..., None]) for p in range(p_max)
+    ]
     return NodePaths(attenuation, exit_azimuth, _residual_sum(residual_from_factors(p_max, pf), smooth))
 
 
@@ -144,7 +148,7 @@ def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, rule: Offset
     h, weight, smooth = rule_nodes(rule, jnp.result_type(cos_theta_o, eta))
     ex = lambda x: jnp.asarray(x)[..., None]  # noqa: E731 - the node axis
     paths = ellipse_paths(p_max, h, Vec(ex(w.y), ex(w.z)), ex(a), ex(b), ex(cos_theta_o), ex(eta))
-    lobes, residual = traced_attenuations(paths, sigma_a, channel_axis=True)
+    lobes, residual = traced_attenuations(paths, jnp.asarray(sigma_a)[..., None, :], channel_axis=True)
     attenuation = [a_p * weight[:, None] for a_p in lobes]
     exit_azimuth = [safe_atan2(e.z, e.y) for e in paths.exit]
     return NodePaths(attenuation, exit_azimuth, _residual_sum(residual, smooth))

@@ -163,10 +163,11 @@ def bcsdf_far(
     """
     params, _, rules, sin_o, cos_o, phi, m = _setup(params, wo, wi, None, tol, max_lobes)
     h, weight, *_ = rule_nodes(REFERENCE_RULE, sin_o.dtype)
-    sin_r, cos_r = sin_o[..., None], cos_o[..., None]  # a node axis K after the samples'
-    pf = absorb(path_geometry(h, sin_r, cos_r, params.eta), params.sigma_a, channel_axis=True)
-    gamma_i, gamma_t = _angles(h, sin_r, cos_r, params.eta)
-    s = azimuthal_scale(params.beta_n)
+    # A node axis K after the samples' axes, on the angles and the (per-sample) parameters.
+    sin_r, cos_r, eta_r = sin_o[..., None], cos_o[..., None], params.eta[..., None]
+    pf = absorb(path_geometry(h, sin_r, cos_r, eta_r), params.sigma_a[..., None, :], channel_axis=True)
+    gamma_i, gamma_t = _angles(h, sin_r, cos_r, eta_r)
+    s = azimuthal_scale(params.beta_n[..., None, None])
     angle = phi.angle[..., None]  # one scattered azimuth per row
 
     def lobe(p, a):  # a: w_k A_p(h_k), (..., K, C)

@@ -134,3 +134,40 @@ def test_panel_rule_converges_to_the_reference(beta_n):
     ]
     assert errs[-1] < 5e-3, errs
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"azimuthal": "panels", "order": 64},
+        {"azimuthal": "marschner"},
+        {"order": 16, "cross_section": hairjax.Ellipse(1.0, 0.8, 0.3)},
+    ],
+    ids=["default", "panels", "marschner", "ellipse"],
+)
+def test_per_sample_parameters_equal_one_call_per_sample(kwargs):
+    """bcsdf_far with a parameter set per direction pair (every field batched) equals one
+    call per pair: the rule's node axis goes after the samples' axes. beta_n >= 0.3 keeps
+    every pair on the same rule of the default (FAR_LEVELS), so the two agree to rounding."""
+    n = 4
+    rng = np.random.default_rng(5)
+    w = rng.normal(size=(2, n, 3))
+    w /= np.linalg.norm(w, axis=-1, keepdims=True)
+    fields = dict(
+        eta=np.linspace(1.4, 1.7, n),
+        sigma_a=np.outer(np.linspace(0.2, 1.0, n), [1.0, 2.0, 3.0]),
+        beta_m=np.linspace(0.2, 0.5, n),
+        beta_n=np.linspace(0.3, 0.6, n),
+        alpha=np.linspace(0.0, 0.05, n),
+    )
+    far = jax.jit(lambda p, wo, wi: hairjax.bcsdf_far(p, wo, wi, **kwargs))
+    batched = np.asarray(far(hairjax.HairParams(**fields), w[0], w[1]))
+    one_by_one = np.stack(
+        [
+            np.asarray(far(hairjax.HairParams(**{k: v[i] for k, v in fields.items()}), w[0][i], w[1][i]))
+            for i in range(n)
+        ]
+    )
+    assert batched.shape == (n, 3)
+    np.testing.assert_allclose(batched, one_by_one, rtol=1e-10)
