@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from ._attenuation import absorb, attenuation_from_factors, path_geometry, residual_from_factors
 from ._azimuthal import azimuthal_scale, detector_density
 from ._bcsdf import REFERENCE_RULE, _prepare, lobe_sum
+from ._compile import eager_compiled
 from ._custom_types import BCSDFValue, Direction, Offset
 from ._farfield import contract, detector_matrix, rule_nodes
 from ._longitudinal import longitudinal_terms
@@ -120,6 +121,7 @@ def _angles(h, sin_theta, cos_theta, eta):
     return safe_asin(h), safe_atan2(ray.sin_gamma_t, ray.cos_gamma_t)
 
 
+@eager_compiled
 def bcsdf(
     params: HairParams,
     wo: Direction,
@@ -147,6 +149,7 @@ def bcsdf(
     return checked(lobe_sum(m, terms, True), rules)
 
 
+@eager_compiled
 def bcsdf_far(
     params: HairParams,
     wo: Direction,

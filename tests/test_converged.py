@@ -79,6 +79,23 @@ def test_tolerance_bounds_what_the_stop_leaves_out():
     assert np.max(np.abs(loose - tight)) < 1e-6 and not np.array_equal(loose, tight)
 
 
+def test_far_field_is_converged_in_the_node_count(monkeypatch):
+    """The far field's rule (256 x 16 Gauss-Legendre nodes in gamma_i, every lobe) against four
+    times as many nodes (1024 x 16), blond hair at beta_n = 0.05, where the lobes are narrowest
+    among these tests: the same values to 1e-10 relative (floor 1e-3), so the node count adds
+    nothing to the converged model's error."""
+    from hairjax._farfield import gauss
+
+    wo, wi, _ = _pairs(8, seed=4)
+    params = _params(0.3, beta_m=0.1, beta_n=0.05)
+    # A fresh trace for each rule (the rule is read when the program is traced).
+    base = np.asarray(jax.jit(lambda p, a, b: converged.bcsdf_far(p, a, b))(params, wo, wi))
+    monkeypatch.setattr(converged, "REFERENCE_RULE", gauss(16, 1024))
+    finer = np.asarray(jax.jit(lambda p, a, b: converged.bcsdf_far(p, a, b))(params, wo, wi))
+    assert not np.array_equal(base, finer)  # two different sums
+    assert _error(base, finer) < 1e-10
+
+
 @pytest.mark.slow
 def test_white_fiber_conserves_energy():
     """At sigma_a = 0 every path together carries all the light (sum_p A_p = 1) and each M_p,
