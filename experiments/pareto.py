@@ -60,6 +60,10 @@ def far_variants():
             v[f"quadrature {order} {dt}"] = (dict(order=order), dt)
     for p in (1, 2, 4, 8, 16):
         v[f"quadrature 64 p_max={p}"] = (dict(order=64, p_max=p), "float64")
+    for order in (64, 128):  # the model's error removed: where the front goes below 1e-2
+        for p in (8, 12):
+            v[f"quadrature {order} p_max={p} float32"] = (dict(order=order, p_max=p), "float32")
+    v["default p_max=8 float32"] = (dict(p_max=8), "float32")
     v["reference rule (p_max=3)"] = (dict(azimuthal="reference"), "float64")
     v["quadrature 64 no residual"] = (dict(order=64, residual=False), "float64")
     for b in ("pbrt", "mitsuba", "gaussian"):
@@ -111,7 +115,7 @@ def near_variants():
     for dt in ("float32", "float64"):
         for b in ("exact", "pbrt", "mitsuba", "gaussian"):
             v[f"M_p {b} {dt}"] = (dict(longitudinal=b), dt)
-        for p in (1, 2, 4, 8, 16):
+        for p in (1, 2, 4, 8, 12, 16):
             v[f"p_max={p} {dt}"] = (dict(p_max=p), dt)
         v[f"no residual {dt}"] = (dict(residual=False), dt)
         v[f"gaussian detector {dt}"] = (dict(detector="gaussian"), dt)
