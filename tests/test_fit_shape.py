@@ -503,3 +503,22 @@ def test_cli_simulate_fit_export_of_an_elliptical_fiber(tmp_path, capsys, monkey
     assert cli.main(["--quiet", "export", str(res), "--to", "pbrt"]) == 0
     out = capsys.readouterr()
     assert out.out.startswith('Material "hair"') and "cross-section (ellipse) is dropped" in out.err
+
+
+def test_optimality_is_verified_on_the_model():
+    """hairjax._fit._result.verified_optimality on costs whose optimum is known in closed form:
+    a quadratic with its minimum at the full Gauss-Newton step keeps the predicted distance;
+    one with its minimum a quarter of the way keeps a quarter of it; a cost that rises in every
+    direction (the predicted optimum is not the model's) gives 0."""
+    from hairjax._fit._result import verified_optimality
+
+    z, step = np.array([0.3, -1.0]), np.array([2e-3, -1e-3])
+
+    def quadratic(minimum):
+        return lambda zs: 0.5 * np.sum((zs - minimum) ** 2, axis=-1) * 1e6
+
+    cost = float(quadratic(z + step)(z[None])[0])
+    assert verified_optimality(0.8, step, z, cost, quadratic(z + step)) == pytest.approx(0.8)
+    cost = float(quadratic(z + 0.25 * step)(z[None])[0])
+    assert verified_optimality(0.8, step, z, cost, quadratic(z + 0.25 * step)) == pytest.approx(0.2)
+    assert verified_optimality(0.8, step, z, 0.0, lambda zs: 1.0 + np.sum(zs**2, axis=-1)) == 0.0

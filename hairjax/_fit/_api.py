@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 import time
@@ -20,7 +21,7 @@ from ._core import FitSettings, fit_core_batch, fit_core_jit
 from ._layout import FitProblem, fit_problem, row_keys, row_layout, stack_problems
 from ._parameters import MELANIN, SECTIONS, SHAPE_PARAMETERS, parameter_names, parameter_vector
 from ._result import FitResult, result_from_core
-from ._solve import LOSSES, SOLVERS, ModelOptions, full_z, linear_scale, residual, solve
+from ._solve import LOSSES, SOLVERS, ModelOptions, full_z, linear_scale, residual, solve, trial_costs
 
 
 def _parse_init(init, spec):
@@ -288,9 +289,17 @@ def fit(
     )
     core = fit_core_jit(problem, z_start, cfg)
     core = jax.device_get(core)
-    seconds = time.perf_counter() - t0
     n_readings = problem.num_samples * problem.num_channels
-    return result_from_core(core, cfg.spec, cfg, problem.channels, problem.sigma_given, n_readings, seconds)
+    trial_cost = None
+    if cfg.spec.section != "circle":  # the optimality is checked on the model (verified_optimality)
+
+        def trial_cost(z_free_trials):
+            return trial_costs(problem, jnp.asarray(z_free_trials), core.z_full, cfg.spec, cfg.opts)
+
+    result = result_from_core(
+        core, cfg.spec, cfg, problem.channels, problem.sigma_given, n_readings, 0.0, trial_cost
+    )
+    return dataclasses.replace(result, seconds=time.perf_counter() - t0)
 
 
 # fit's options and their defaults, read from its signature (so the batch and objective

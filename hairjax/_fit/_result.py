@@ -40,7 +40,8 @@ class FitResult:
         degenerate parameters, a second minimum).
       starts: (cost, steps, result) of every start (stage 1, on the subsample).
       optimality: the Gauss-Newton step still left at the end, in standard errors (max over
-        the free parameters); above 0.1 the verdict says the solver stopped early.
+        the free parameters); above 0.1 the verdict says the solver stopped early. For an
+        elliptical section the step is tried on the model first (:func:`verified_optimality`).
       cross_section: "circle", "ellipse" or "random" (the fit's ``cross_section``).
       aspect: the equal-area ellipse's minor / major axis ratio (<= 1), or None for the circle.
       rotation: the major axis's mounting rotation in radians, in [-pi/2, pi/2), from y toward
@@ -350,7 +351,28 @@ def _covariance(jtj):
     return cov, undetermined
 
 
-def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings, seconds):
+STEP_FRACTIONS = (0.25, 0.5, 1.0)  # of the Gauss-Newton step, tried by verified_optimality
+
+
+def verified_optimality(optimality, step, z_free, cost, trial_cost):
+    """The distance to the optimum in standard errors, checked on the model itself.
+
+    ``optimality``: the Gauss-Newton step ``step`` left at ``z_free``, in standard errors,
+    as the linearisation predicts it. ``trial_cost(z)`` gives the cost at the rows of z. The
+    step is tried at :data:`STEP_FRACTIONS`; the distance left is ``optimality`` times the
+    fraction whose cost is lowest, or 0 if none is below ``cost``: where the model is not
+    smooth at the scale of a standard error (the elliptical fits' cost can jump within a
+    small fraction of the step, docs/fitting.md §7), the linear prediction points at an
+    optimum that the model does not have.
+    """
+    fractions = np.asarray(STEP_FRACTIONS)
+    trials = np.asarray(z_free, float)[None, :] + fractions[:, None] * np.asarray(step, float)[None, :]
+    costs = np.asarray(trial_cost(trials), float)
+    best = int(np.argmin(costs))
+    return float(optimality * fractions[best]) if costs[best] < cost else 0.0
+
+
+def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings, seconds, trial_cost=None):
     free_idx = list(spec.free_index)
     nf = len(free_idx)
     labels_all = spec.labels()
@@ -384,6 +406,8 @@ def result_from_core(core, spec, cfg, problem_channels, sigma_given, n_readings,
     step = -(cov / inflate**2) @ np.asarray(core.jtr, float)
     ok = np.isfinite(sd0) & (sd0 > 0)
     optimality = float(np.max(np.abs(step[ok]) / sd0[ok])) if np.any(ok) else 0.0
+    if optimality > 0.1 and trial_cost is not None:
+        optimality = verified_optimality(optimality, step, core.z_free, float(core.cost), trial_cost)
     # Other starts (stage 1, on the subsample) that ended in a different minimum of
     # statistically equal cost: parameters apart by > 3 of their subsample standard errors.
     others = []

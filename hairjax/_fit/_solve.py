@@ -199,6 +199,16 @@ def solve(
     )
 
 
+@eqx.filter_jit
+def trial_costs(problem, z_free_trials, z_fixed, spec, opts):
+    """The solver's cost 1/2 sum r^2 at each row of ``z_free_trials`` (T, n_free), one program."""
+
+    def cost(z_free):
+        return 0.5 * jnp.sum(jnp.square(residual(z_free, (problem, z_fixed, spec, opts))))
+
+    return jax.vmap(cost)(z_free_trials)
+
+
 def diagnostics(problem, z_free, z_fixed, spec, opts, r, jac):
     """J^T J and J^T r of the (robust) residual in z, plain chi^2, plain residuals, the fitted model."""
     r_plain = r if opts.loss == "linear" else plain_residual(z_free, problem, z_fixed, spec, opts)
