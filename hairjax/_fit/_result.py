@@ -361,9 +361,9 @@ def verified_optimality(optimality, step, z_free, cost, trial_cost):
     as the linearisation predicts it. ``trial_cost(z)`` gives the cost at the rows of z. The
     step is tried at :data:`STEP_FRACTIONS`; the distance left is ``optimality`` times the
     fraction whose cost is lowest, or 0 if none is below ``cost``: where the model is not
-    smooth at the scale of a standard error (the elliptical fits' cost can jump within a
-    small fraction of the step, docs/fitting.md §7), the linear prediction points at an
-    optimum that the model does not have.
+    smooth at the scale of a standard error (an elliptical fit's cost has square-root cusps
+    where a kink of the near field in h crosses a quadrature node, docs/fitting.md §7), the
+    linear prediction points at an optimum that the model does not have.
     """
     fractions = np.asarray(STEP_FRACTIONS)
     trials = np.asarray(z_free, float)[None, :] + fractions[:, None] * np.asarray(step, float)[None, :]
