@@ -182,8 +182,8 @@ def refraction_angle(h, sin_theta, cos_theta, eta):
     return safe_atan2(ray.sin_gamma_t, ray.cos_gamma_t)
 
 
-def exit_azimuth_from_angles(p: int, gamma_i, gamma_t):
-    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (unwrapped)."""
+def exit_azimuth_from_angles(p, gamma_i, gamma_t):
+    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (unwrapped); p a Python int or a traced one."""
     return 2.0 * p * gamma_t - 2.0 * gamma_i + p * PI
 
 

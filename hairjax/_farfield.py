@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from ._attenuation import (
+    PathFactors,
     attenuation_from_factors,
     exit_azimuth_kernel,
     path_factors,
@@ -102,13 +103,28 @@ class NodePaths(NamedTuple):
     residual: jnp.ndarray
 
 
-def _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule):
-    """The nodes h (K,), both weights (K,), and the path factors on the nodes, (..., K, C)."""
+class NodeFactors(NamedTuple):
+    """The h nodes of a rule, with a node axis K after the rows' axes: h and both weights
+    (K,) (:func:`rule_nodes`), sin and cos of theta_o and eta with that axis (..., 1), and the
+    path factors on the nodes, (..., K, C)."""
+
+    h: jnp.ndarray
+    weight: jnp.ndarray
+    smooth: jnp.ndarray
+    sin_theta: jnp.ndarray
+    cos_theta: jnp.ndarray
+    eta: jnp.ndarray
+    factors: PathFactors
+
+
+def node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule) -> NodeFactors:
+    """:class:`NodeFactors` of ``rule`` for rows of incident inclination theta_o and (per-row)
+    eta and sigma_a."""
     h, weight, smooth = rule_nodes(rule, jnp.result_type(sin_theta_o, eta))
-    # The node axis K follows the rows' axes, on the angles and on (per-row) eta and sigma_a.
     sin_r, cos_r = jnp.asarray(sin_theta_o)[..., None], jnp.asarray(cos_theta_o)[..., None]
     eta_r, sigma_a_r = jnp.asarray(eta)[..., None], jnp.asarray(sigma_a)[..., None, :]
-    return h, weight, smooth, sin_r, cos_r, path_factors(h, sin_r, cos_r, eta_r, sigma_a_r, channel_axis=True)
+    pf = path_factors(h, sin_r, cos_r, eta_r, sigma_a_r, channel_axis=True)
+    return NodeFactors(h, weight, smooth, sin_r, cos_r, eta_r, pf)
 
 
 def _residual_sum(residual, weight):
@@ -119,8 +135,8 @@ def _residual_sum(residual, weight):
 def residual_term(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, order: int):
     """:attr:`NodePaths.residual` alone (the far field of the residual lobe, smooth in h), on
     Gauss-Legendre of ``order`` nodes."""
-    *_, smooth, _, _, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, gauss(order))
-    return _residual_sum(residual_from_factors(p_max, pf), smooth)
+    n = node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, gauss(order))
+    return _residual_sum(residual_from_factors(p_max, n.factors), n.smooth)
 
 
 def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, rule: OffsetRule) -> NodePaths:
@@ -129,12 +145,12 @@ def circle_paths(eta, sigma_a, sin_theta_o, cos_theta_o, *, p_max: int, rule: Of
     A_p from the path factors of :mod:`hairjax._attenuation` and Phi(p, h) = 2 p gamma_t -
     2 gamma_i + p pi (docs/theory.md §4-§5), both depending on theta_o only.
     """
-    h, weight, smooth, sin_r, cos_r, pf = _node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule)
-    attenuation = [attenuation_from_factors(p, pf) * weight[:, None] for p in range(p_max)]
-    exit_azimuth = [
-        exit_azimuth_kernel(p, h, sin_r, cos_r, jnp.asarray(eta)[..., None]) for p in range(p_max)
-    ]
-    return NodePaths(attenuation, exit_azimuth, _residual_sum(residual_from_factors(p_max, pf), smooth))
+    n = node_factors(eta, sigma_a, sin_theta_o, cos_theta_o, rule)
+    attenuation = [attenuation_from_factors(p, n.factors) * n.weight[:, None] for p in range(p_max)]
+    exit_azimuth = [exit_azimuth_kernel(p, n.h, n.sin_theta, n.cos_theta, n.eta) for p in range(p_max)]
+    return NodePaths(
+        attenuation, exit_azimuth, _residual_sum(residual_from_factors(p_max, n.factors), n.smooth)
+    )
 
 
 def traced_paths(eta, sigma_a, cos_theta_o, w, a, b, *, p_max: int, rule: OffsetRule) -> NodePaths:

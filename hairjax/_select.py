@@ -12,13 +12,10 @@ Candidates (the knobs that trade accuracy for time):
   an elliptical scene (``cross_section``), also the circle of equal area in its place
   (``section="circle"``), which is cheaper and, for a nearly round fiber, within the tolerance
   (docs/cross_sections.md §8).
-Reference: for the circle, the converged model (:mod:`hairjax.converged`: explicit lobes until
-the paths left carry 1e-8 of the light, exact Bessel, float64, the far field on the 256 x
-16-node reference rule), so that the residual lobe's shape counts as the error it is
-(docs/models.md, "The converged model"); the default p_max = 3 passes only where the fiber
-absorbs enough. For an ellipse, which the converged model does not cover, the section's own
-model at p_max = 3 plus the residual (exact trace, the 4096-panel far-field rule), and the
-candidates stop at p_max = 3. Marschner's root sum and the Gaussian M_p / detector are not
+Reference: for the circle, the converged model (:mod:`hairjax.converged`, docs/models.md), so
+that the residual lobe's shape counts as the error it is; for an ellipse, which it does not
+cover, the section's own model at p_max = 3 plus the residual (exact trace, 4096 panels), and
+candidates up to p_max = 3. Marschner's root sum and the Gaussian M_p / detector are not
 candidates.
 
 Error: max over channels, probe pairs and parameter samples of
@@ -27,11 +24,10 @@ Error: max over channels, probe pairs and parameter samples of
 model, evaluates errors (one jitted program per candidate, on a small probe set) from the
 cheapest up, and times the cheapest few that pass with ``jit`` on ``time_pairs`` pairs; the
 fastest measured wins.
-The search starts at the fewest explicit lobes at which the most faithful variant (residual
-lobe, exact Bessel, the highest precision, far field on the default rule) passes, and, in the
-far field, at the lowest quadrature order at which that variant passes; a failing candidate
-is rejected at its first parameter sample over the target (the range's corners come first);
-the default rule (``order=None``, chosen from beta_n) is a candidate in every variant.
+It starts at the fewest lobes, and (far field) the lowest order, at which the most faithful
+variant (residual, exact Bessel, highest precision) passes; a failing candidate is rejected at
+its first parameter sample over the target (the range's corners come first); the default
+rule (``order=None``, chosen from beta_n) is a candidate in every variant.
 
 Precision: the reference is computed in float64 whatever the process's setting, inside a
 scoped ``jax.enable_x64(True)`` that leaves the user's global flag as it was. The candidates
@@ -209,10 +205,6 @@ def _reference_program(field):
     return jax.jit(reference)
 
 
-def _reference(field, params, wo, wi, h, section):
-    return _reference_program(field)(params, wo, wi, h, section)
-
-
 def probe_pairs(n: int, seed: int = 0):
     """n direction pairs (pbrt frame) and offsets h: uniform on the sphere, h uniform in [-1, 1]."""
     rng = np.random.default_rng(seed)
@@ -283,8 +275,10 @@ def reference_values(field, params_list, wo, wi, h, cross_section=None):
         params_list = [HairParams(**a) for a in arrays]  # float64 leaves: built inside the scope
         section = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
         if field == "near":
-            return np.asarray(_reference(field, _stack(params_list), wo[None], wi[None], h[None], section))
-        return np.stack([np.asarray(_reference(field, p, wo, wi, h, section)) for p in params_list])
+            return np.asarray(
+                _reference_program(field)(_stack(params_list), wo[None], wi[None], h[None], section)
+            )
+        return np.stack([np.asarray(_reference_program(field)(p, wo, wi, h, section)) for p in params_list])
 
 
 def _cast(config: ModelConfig, params, wo, wi, h):
@@ -325,7 +319,7 @@ def model_error(
     if config.field == "near":
         args = _cast(config, _stack(params_list), wo[None], wi[None], h[None])
         return error(np.asarray(_compiled(config)(*args, section), np.float64), ref)
-    # The far field's node axis does not broadcast against batched parameters: loop.
+    # The far field one sample at a time, so that a failing candidate stops at its first one over.
     worst = 0.0
     for p, r in zip(params_list, ref):
         value = _compiled(config)(*_cast(config, p, wo, wi, h), section)
@@ -453,10 +447,9 @@ def select_model(
             errors[c] = e  # passed on every sample: its error is complete, reused by the search
         return errors[c]
 
-    # The number of explicit lobes and (far field) the quadrature order set the error floors
-    # (the residual lobe's shape; aliasing of narrow lobes): no cruder variant passes where
-    # the most faithful one fails, so the search skips those p_max and orders, most of the
-    # candidates (each a compile and call or more).
+    # The lobe count and (far field) the order set the error floors (the residual lobe's shape,
+    # aliasing): no cruder variant passes where the most faithful one fails, so the search skips
+    # those p_max and orders, most of the candidates (each a compile and call or more).
     p_floor = next((p for p in _p_values(sections) if faithful_error(p, None) <= target), None)
     pool = [c for c in pool if p_floor is not None and c.p_max >= p_floor]
     if field == "far" and p_floor is not None:

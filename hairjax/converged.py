@@ -31,16 +31,21 @@ length depends on the values, which reverse mode cannot differentiate.
 import jax
 import jax.numpy as jnp
 
-from ._attenuation import absorb, attenuation_from_factors, path_geometry, residual_from_factors
+from ._attenuation import (
+    attenuation_from_factors,
+    exit_azimuth_from_angles,
+    path_factors,
+    refraction_angle,
+    residual_from_factors,
+)
 from ._azimuthal import azimuthal_scale, detector_density
 from ._bcsdf import REFERENCE_RULE, _prepare, lobe_sum
 from ._compile import eager_compiled
 from ._custom_types import BCSDFValue, Direction, Offset
-from ._farfield import contract, detector_matrix, rule_nodes
+from ._farfield import contract, detector_matrix, node_factors
 from ._longitudinal import longitudinal_terms
 from ._params import HairParams
-from ._projection import project
-from ._safe import PI, safe_asin, safe_atan2, wrap_angle
+from ._safe import PI, safe_asin, wrap_angle
 from ._validate import checked, int_option, nonnegative_number
 
 __all__ = ["bcsdf", "bcsdf_far", "TOL", "MAX_LOBES"]
@@ -111,16 +116,6 @@ def azimuthal_terms(pf, weight, lobe, integrate, *, tol, max_lobes):
     return head + [acc + integrate(tail) * (1.0 / (2.0 * PI))]
 
 
-def _exit_azimuth(p, gamma_i, gamma_t):
-    """Phi(p, h) = 2 p gamma_t - 2 gamma_i + p pi (docs/theory.md §5), from the angles."""
-    return 2.0 * p * gamma_t - 2.0 * gamma_i + p * PI
-
-
-def _angles(h, sin_theta, cos_theta, eta):
-    ray = project(h, sin_theta, cos_theta, eta)
-    return safe_asin(h), safe_atan2(ray.sin_gamma_t, ray.cos_gamma_t)
-
-
 @eager_compiled
 def bcsdf(
     params: HairParams,
@@ -137,12 +132,12 @@ def bcsdf(
     summed may carry at the stop; ``max_lobes``: the most lobes summed (the rest stays uniform).
     """
     params, h, rules, sin_o, cos_o, phi, m = _setup(params, wo, wi, h, tol, max_lobes)
-    pf = absorb(path_geometry(h, sin_o, cos_o, params.eta), params.sigma_a, channel_axis=True)
-    gamma_i, gamma_t = _angles(h, sin_o, cos_o, params.eta)
+    pf = path_factors(h, sin_o, cos_o, params.eta, params.sigma_a, channel_axis=True)
+    gamma_i, gamma_t = safe_asin(h), refraction_angle(h, sin_o, cos_o, params.eta)
     s = azimuthal_scale(params.beta_n)
 
-    def lobe(p, a):
-        x = wrap_angle(phi.angle - _exit_azimuth(p, gamma_i, gamma_t))
+    def lobe(p, a):  # docs/theory.md §5
+        x = wrap_angle(phi.angle - exit_azimuth_from_angles(p, gamma_i, gamma_t))
         return a * detector_density(x, s)[..., None]
 
     terms = azimuthal_terms(pf, 1.0, lobe, lambda a: a, tol=tol, max_lobes=max_lobes)
@@ -165,19 +160,16 @@ def bcsdf_far(
     nodes in gamma_i) for every lobe; the stop reads the tail integrated over h.
     """
     params, _, rules, sin_o, cos_o, phi, m = _setup(params, wo, wi, None, tol, max_lobes)
-    h, weight, *_ = rule_nodes(REFERENCE_RULE, sin_o.dtype)
-    # A node axis K after the samples' axes, on the angles and the (per-sample) parameters.
-    sin_r, cos_r, eta_r = sin_o[..., None], cos_o[..., None], params.eta[..., None]
-    pf = absorb(path_geometry(h, sin_r, cos_r, eta_r), params.sigma_a[..., None, :], channel_axis=True)
-    gamma_i, gamma_t = _angles(h, sin_r, cos_r, eta_r)
-    s = azimuthal_scale(params.beta_n[..., None, None])
+    n = node_factors(params.eta, params.sigma_a, sin_o, cos_o, REFERENCE_RULE)
+    gamma_i, gamma_t = safe_asin(n.h), refraction_angle(n.h, n.sin_theta, n.cos_theta, n.eta)
+    s = azimuthal_scale(params.beta_n[..., None, None])  # against the (M, K) detector matrix
     angle = phi.angle[..., None]  # one scattered azimuth per row
 
     def lobe(p, a):  # a: w_k A_p(h_k), (..., K, C)
-        d = detector_matrix(angle, _exit_azimuth(p, gamma_i, gamma_t), s, "logistic")
+        d = detector_matrix(angle, exit_azimuth_from_angles(p, gamma_i, gamma_t), s, "logistic")
         return contract(d, a)[..., 0, :]
 
     terms = azimuthal_terms(
-        pf, weight[:, None], lobe, lambda a: jnp.sum(a, axis=-2), tol=tol, max_lobes=max_lobes
+        n.factors, n.weight[:, None], lobe, lambda a: jnp.sum(a, axis=-2), tol=tol, max_lobes=max_lobes
     )
     return checked(lobe_sum(m, terms, True), rules)
